@@ -1,0 +1,1 @@
+"""Weight conversion from PyTorch checkpoints: the only runtime user of torch."""

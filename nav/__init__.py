@@ -1,0 +1,1 @@
+"""Navigation: frame sources, the robot loop, the simulator bridge, evaluation and benchmarks."""

@@ -1,0 +1,1 @@
+"""Training: datasets, augmentations, optimisers and the `train.run` CLI (to come)."""

@@ -1,0 +1,6 @@
+"""vitjax: DINO ViT-S/8 patch segmentation and potential-field steering for Duckietown, in JAX.
+
+The model library: importable with jax, flax, optax, orbax and numpy only (never torch).
+"""
+
+__version__ = "0.1.0"
