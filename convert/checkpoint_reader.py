@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,11 @@ def sha256(path: Path) -> str:
 
 
 def _one_line(e: Exception) -> str:
-    text = " ".join(str(e).split())
+    text = str(e)
+    if text.startswith("Weights only load failed"):  # keep torch's reason, drop its boilerplate paragraphs
+        parts = [p for p in text.split("\n\n") if p.strip() and not p.startswith(("Weights only", "Check the doc"))]
+        text = parts[0] if parts else "weights-only unpickler refused the file"
+    text = " ".join(text.split())
     return text[:300] + ("..." if len(text) > 300 else "") or type(e).__name__
 
 
@@ -43,18 +48,17 @@ def torch_load(path: Path):
     except ImportError:
         raise CheckpointError("reading .pth files needs torch: pip install 'vitjax[torch]'") from None
     try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
+        with warnings.catch_warnings(), torch.serialization.safe_globals([argparse.Namespace]):
+            warnings.simplefilter("ignore")  # e.g. torch's pickle-protocol notice: the error line says enough
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle, zip and torch errors all mean the same here: not a loadable checkpoint
-        msg = _one_line(e)
-        if "Weights only load failed" in msg or "Unsupported global" in msg:
-            found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", msg)
-            what = f" ({found.group(1)})" if found else ""
+        found = re.search(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL) ([\w.]+)", str(e))
+        if found:
             raise CheckpointError(
-                f"{path} holds pickled code or objects{what} that a weights-only load refuses; "
+                f"{path} holds pickled code or objects ({found.group(1)}) that a weights-only load refuses; "
                 "export a plain state_dict of tensors"
             ) from None
-        raise CheckpointError(f"{path} is not a readable PyTorch checkpoint: {msg}") from None
+        raise CheckpointError(f"{path} is not a readable PyTorch checkpoint: {_one_line(e)}") from None
 
 
 def _is_tensor_dict(obj) -> bool:
