@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from vitjax import vit
+from vitjax.atomic_dir import atomic_directory
 
 FORMAT = "vitjax.backbone"
 FORMAT_VERSION = 1
@@ -70,39 +68,19 @@ def save(out_dir, params: dict, config: vit.ViTConfig, source: dict, *, overwrit
     import orbax.checkpoint as ocp
 
     check_params(params, config)
-    out = Path(out_dir).absolute()
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists (pass overwrite to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    old = None
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        tmp.chmod(0o777 & ~umask)  # mkdtemp makes it 0700; give the final directory normal permissions
-        host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": dataclasses.asdict(config),
+        "depth": config.depth,
+        "param_count": vit.param_count(host),
+        "source": source,
+    }
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         ocp.v1.save(tmp / "params", host)
-        meta = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "config": dataclasses.asdict(config),
-            "depth": config.depth,
-            "param_count": vit.param_count(host),
-            "source": source,
-        }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            out.rename(old)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and not out.exists():
-            old.rename(out)  # put the previous backbone back
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return out
+    return Path(out_dir).absolute()
 
 
 def read_meta(path) -> dict:
