@@ -1,0 +1,76 @@
+"""Make a labelled dataset in the VOC layout (see train/voc_writer.py), from the simulator or from labelme.
+
+    python -m train.make_dataset sim --out data/duckietown_sim --n 100 --seed 42 [--maps vitjax_loop vitjax_obstacles] [--resolution 480]
+    python -m train.make_dataset labelme --in my_annotations/ --out data/my_duckietown
+
+`sim` renders frames from the Duckietown simulator (needs `bash nav/sim/setup.sh` once) at poses spread along
+the lanes with realistic offsets and heading errors, with per-pixel labels from the simulator's own scene
+(nav/sim). `labelme` imports labelme JSON files (the authors' real-data path). Both split 70/15/15 with
+`--seed` (default 42), write atomically, and refuse bad input with one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from train import labelme_import, voc_writer
+
+EXIT_REFUSED = 2
+
+
+def run_labelme(args) -> dict:
+    paths = labelme_import.find_annotations(args.in_dir)
+
+    def samples():
+        for path in tqdm(paths, desc="labelme", unit="file"):
+            rgb, label = labelme_import.read_annotation(path)
+            yield path.stem, rgb, label
+
+    info = {"source": "labelme", "input": str(args.in_dir)}
+    return voc_writer.write_dataset(args.out, len(paths), samples(), seed=args.seed, overwrite=args.overwrite,
+                                    info=info)
+
+
+def run_sim(args) -> dict:
+    from train import sim_dataset  # imports the simulator client only for this subcommand
+
+    return sim_dataset.generate(args)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.make_dataset", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="source", required=True)
+    sim = sub.add_parser("sim", help="render a labelled dataset in the Duckietown simulator")
+    sim.add_argument("--n", type=int, default=100, help="number of frames")
+    sim.add_argument("--maps", nargs="+", default=["vitjax_loop", "vitjax_obstacles"])
+    sim.add_argument("--resolution", type=int, default=480, help="camera frame height; width is 4/3 of it")
+    lm = sub.add_parser("labelme", help="import labelme JSON annotations")
+    lm.add_argument("--in", dest="in_dir", required=True, type=Path)
+    for p in (sim, lm):
+        p.add_argument("--out", required=True, type=Path)
+        p.add_argument("--seed", type=int, default=42, help="split (and, for sim, pose) seed")
+        p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    args = parser.parse_args(argv)
+    if args.out.exists() and not args.overwrite:
+        print(f"make_dataset: error: --out {args.out} already exists; pass --overwrite to replace it", file=sys.stderr)
+        return EXIT_REFUSED
+    try:
+        info = run_sim(args) if args.source == "sim" else run_labelme(args)
+    except (ValueError, RuntimeError) as e:  # LabelmeError, SimError, bad arguments: all one line
+        print(f"make_dataset: error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    except OSError as e:
+        print(f"make_dataset: error: cannot write {args.out}: {e.strerror or e}", file=sys.stderr)
+        return 1
+    freq = ", ".join(f"{k} {v:.3f}" for k, v in info["class_pixel_frequency"].items() if v > 0)
+    print(f"wrote {args.out}: {info['splits']}; class pixel frequency: {freq}")
+    print(f"contact sheet: {args.out / 'contact_sheet.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
