@@ -26,9 +26,9 @@ def run_labelme(args) -> dict:
     paths = labelme_import.find_annotations(args.in_dir)
 
     def samples():
-        for path in tqdm(paths, desc="labelme", unit="file"):
+        for i, path in enumerate(tqdm(paths, desc="labelme", unit="file")):
             rgb, label = labelme_import.read_annotation(path)
-            yield path.stem, rgb, label
+            yield i, path.stem, rgb, label
 
     info = {"source": "labelme", "input": str(args.in_dir)}
     return voc_writer.write_dataset(args.out, len(paths), samples(), seed=args.seed, overwrite=args.overwrite,

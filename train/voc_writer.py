@@ -75,17 +75,17 @@ def split_of(n: int, seed: int = 42, fractions=(0.7, 0.15, 0.15)) -> list[str]:
 
 
 def write_dataset(out_dir, n: int, samples, *, seed: int = 42, overwrite: bool = False, info=None) -> dict:
-    """Write `samples` (an iterable of (stem, rgb uint8 (H, W, 3), label int (H, W)), n of them) atomically.
-
-    Returns the dataset.json record. Nothing appears at `out_dir` unless every sample was written."""
+    """Write `samples` atomically: an iterable of (index in 0..n-1, stem, rgb uint8 (H, W, 3), label int (H, W)),
+    in any order. The index picks the split. Returns the dataset.json record. Nothing appears at `out_dir`
+    unless all n samples were written."""
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         writer = _Writer(tmp, n, seed, info)
-        count = 0
-        for stem, rgb, label in samples:
-            writer.add(count, stem, rgb, label)
-            count += 1
-        if count != n:
-            raise ValueError(f"expected {n} samples, got {count}")
+        seen = set()
+        for index, stem, rgb, label in samples:
+            writer.add(index, stem, rgb, label)
+            seen.add(index)
+        if seen != set(range(n)):
+            raise ValueError(f"expected samples 0..{n - 1}, got {len(seen)} of them")
         return writer.finish()
 
 
@@ -116,6 +116,7 @@ class _Writer:
         self.counts += np.bincount(np.where(label == IGNORE_ID, len(CLASS_NAMES), label).ravel(),
                                    minlength=len(CLASS_NAMES) + 1)
         self.written[self.splits[index]].append(stem)
+        self.written[self.splits[index]].sort()
 
     def finish(self) -> dict:
         total = max(int(self.counts.sum()), 1)

@@ -1,0 +1,49 @@
+"""Frames and per-pixel labels from the Duckietown simulator, for `python -m train.make_dataset sim`.
+
+Frame i goes to map `maps[i % len(maps)]` and is rendered at a pose drawn with seed (seed, i): a point along
+the right lane of a random road tile, offset up to 8 cm from the lane centre and turned up to 0.35 rad from
+the lane direction (the spread a lane-following robot sees, including its mistakes). With domain
+randomisation on, the simulator also varies lighting, textures and camera pose per episode. Labels come
+from the simulator's scene (nav/sim/labelpass.py), not from colours.
+"""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+from nav.sim.client import SimClient
+from train import voc_writer
+
+MAX_OFFSET_M = 0.08
+MAX_HEADING_RAD = 0.35
+
+
+def frame_seed(seed: int, index: int) -> int:
+    return seed * 1_000_003 + index
+
+
+def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True):
+    """Yields (i, stem, rgb, label) for i = 0..n-1, map by map."""
+    width = height * 4 // 3
+    by_map = {m: [i for i in range(n) if i % len(maps) == k] for k, m in enumerate(maps)}
+    with tqdm(total=n, desc="sim frames", unit="frame") as bar:
+        for name, indices in by_map.items():
+            if not indices:
+                continue
+            with SimClient(map_name=name, width=width, height=height, domain_rand=domain_rand, seed=seed) as sim:
+                for i in indices:
+                    sim.reset(seed=frame_seed(seed, i))  # new episode: new domain randomisation draw
+                    frame, _ = sim.sample_pose(frame_seed(seed, i), MAX_OFFSET_M, MAX_HEADING_RAD)
+                    yield i, f"{name}_{i:04d}", frame, sim.labels().astype("int32")
+                    bar.update(1)
+
+
+def generate(args) -> dict:
+    if args.n < 1:
+        raise ValueError(f"--n must be at least 1, got {args.n}")
+    if args.resolution < 48 or args.resolution % 8:
+        raise ValueError(f"--resolution must be a multiple of 8 and at least 48, got {args.resolution}")
+    info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution,
+            "max_offset_m": MAX_OFFSET_M, "max_heading_rad": MAX_HEADING_RAD}
+    samples = render_frames(args.maps, args.n, args.seed, args.resolution)
+    return voc_writer.write_dataset(args.out, args.n, samples, seed=args.seed, overwrite=args.overwrite, info=info)
