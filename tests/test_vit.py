@@ -130,3 +130,20 @@ def test_peaked_attention_is_as_exact_as_torch_float32():
         assert np.abs(np.asarray(tokens) - t32.numpy()).max() <= 1e-4
         assert ours_a <= 1.5 * torch_a + 1e-6, (depth, ours_a, torch_a)
         assert ours_t <= 1.5 * torch_t + 1e-6, (depth, ours_t, torch_t)
+
+
+@pytest.mark.parametrize("size", [(480, 480), (240, 320)], ids=lambda s: f"{s[0]}x{s[1]}")
+def test_parity_without_attention_uses_chunked_path(size, reference, converted):
+    """Without return_attention every block takes the query-chunked path (N > 256): same tokens."""
+    import torch
+
+    h, w = size
+    images = np.random.default_rng(h * 1000 + w).standard_normal((1, 3, h, w)).astype(np.float32)
+    params, config = converted[3]
+    assert config.attention_chunk is not None and 1 + (h // 8) * (w // 8) > config.attention_chunk
+    with torch.no_grad():
+        ref_tokens, _ = reference(torch.from_numpy(images), n_blocks=3)
+    tokens = jax.jit(vit.apply, static_argnums=2)(params, jnp.asarray(images.transpose(0, 2, 3, 1)), config)
+    err = float(np.abs(np.asarray(tokens) - ref_tokens.numpy()).max())
+    PARITY[f"vit depth  3 {h}x{w} tokens (chunked attention)"] = err
+    assert err <= 1e-4

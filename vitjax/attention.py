@@ -1,8 +1,14 @@
-"""Multi-head softmax attention, the one place the (N, N) score matrix is formed.
+"""Multi-head softmax attention, the one place the score matrix is formed.
 
 Callers pass q, k, v as (B, N, heads, head_dim) and get (B, N, heads, head_dim) back; softmax probabilities
-(B, heads, N, N) are returned only on request (the last block, for attention maps). A memory-efficient
-query-chunked path can replace `dense_attention` behind `multi_head_attention` without changing callers.
+(B, heads, N, N) are returned only on request (the last block, for attention maps).
+
+Two paths with the same numbers (every query row is computed by the same operations):
+- dense: one (B, heads, N, N) score matrix. Needed when the probabilities are returned.
+- query-chunked: queries in blocks of `chunk` rows against all keys, one block at a time (`lax.map`), each
+  block rematerialised in the backward pass; peak memory is (B, heads, chunk, N) instead of (B, heads, N, N)
+  (at 960x960, 14,401 tokens: 88 MB instead of 5 GB per layer). The last block is zero-padded queries,
+  whose rows are dropped: keys are never padded, so no masking is needed.
 """
 
 from __future__ import annotations
@@ -14,15 +20,33 @@ import jax.numpy as jnp
 def dense_attention(q, k, v, *, return_probs: bool, precision=None):
     """softmax(q k^T / sqrt(head_dim)) v, exactly as DINO's `Attention.forward` orders it.
 
-    q, k, v: (B, N, H, Dh). Returns (out (B, N, H, Dh), probs (B, H, N, N) or None).
+    q: (B, Nq, H, Dh), k, v: (B, N, H, Dh). Returns (out (B, Nq, H, Dh), probs (B, H, Nq, N) or None).
     """
     scale = q.shape[-1] ** -0.5  # 1/8 for head_dim 64: a power of two, so where it is applied is exact
-    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, precision=precision) * scale  # (B, H, N, N)
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, precision=precision) * scale  # (B, H, Nq, N)
     probs = jax.nn.softmax(logits, axis=-1)
     out = jnp.einsum("bhqk,bkhd->bqhd", probs, v, precision=precision)
     return out, (probs if return_probs else None)
 
 
-def multi_head_attention(q, k, v, *, return_probs: bool = False, precision=None):
-    """The attention used by every block; see `dense_attention` for shapes."""
+def chunked_attention(q, k, v, *, chunk: int, precision=None):
+    """Query-chunked attention, equal to `dense_attention` row by row. q, k, v: (B, N, H, Dh)."""
+    b, n, h, d = q.shape
+    n_chunks = -(-n // chunk)
+    qp = jnp.pad(q, ((0, 0), (0, n_chunks * chunk - n), (0, 0), (0, 0)))
+    qc = qp.reshape(b, n_chunks, chunk, h, d).swapaxes(0, 1)  # (n_chunks, B, chunk, H, Dh)
+
+    @jax.checkpoint  # backward recomputes each block's scores instead of storing all of them
+    def block(qi):
+        return dense_attention(qi, k, v, return_probs=False, precision=precision)[0]
+
+    out = jax.lax.map(block, qc)  # (n_chunks, B, chunk, H, Dh)
+    return out.swapaxes(0, 1).reshape(b, n_chunks * chunk, h, d)[:, :n]
+
+
+def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | None = None, precision=None):
+    """The attention every block uses: chunked when `chunk` is set, the sequence is longer than it, and no
+    probabilities are asked for; dense otherwise. See `dense_attention` for shapes."""
+    if chunk and q.shape[1] > chunk and not return_probs:
+        return chunked_attention(q, k, v, chunk=chunk, precision=precision), None
     return dense_attention(q, k, v, return_probs=return_probs, precision=precision)

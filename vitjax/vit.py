@@ -43,6 +43,9 @@ class ViTConfig:
     # Matmul precision: None = the backend's default (full f32 on CPU; TF32/bf16 passes on GPU/TPU).
     # "highest" gives PyTorch-f32 parity on accelerators at some speed cost.
     precision: str | None = None
+    # Query-block size of the memory-efficient attention, used when a sequence is longer than it (None: always
+    # dense). The last block's attention probabilities, when requested, always come from the dense path.
+    attention_chunk: int | None = 256
 
     def __post_init__(self):
         if not 1 <= self.depth <= 12:
@@ -171,7 +174,9 @@ def _block(p, x, config, return_attention):
     qkv = _dense(p["attn"]["qkv"], y, prec)  # (B, N, 1152), laid out as (3, heads, head_dim)
     qkv = qkv.reshape(b, n, 3, config.num_heads, config.head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
-    out, probs = attention_lib.multi_head_attention(q, k, v, return_probs=return_attention, precision=prec)
+    out, probs = attention_lib.multi_head_attention(
+        q, k, v, return_probs=return_attention, chunk=config.attention_chunk, precision=prec
+    )
     x = x + _dense(p["attn"]["proj"], out.reshape(b, n, d), prec)
     y = _layer_norm(p["norm2"], x, config.ln_eps)
     y = jax.nn.gelu(_dense(p["mlp"]["fc1"], y, prec), approximate=False)  # exact (erf) GELU, like nn.GELU
