@@ -49,7 +49,7 @@ def test_round_trip(tmp_path, capsys):
     assert (out / "class_names.txt").read_text().split() == list(CLASS_NAMES)
     split, stem = "train", splits["train"][0]
     label = np.load(out / split / "SegmentationClass" / f"{stem}.npy")
-    assert label.dtype == np.int32 and label.shape == (48, 64)
+    assert label.dtype == np.int8 and label.shape == (48, 64)
     assert label[5, 50] == CLASS_ID["white-lane"]
     assert label[25, 5] == CLASS_ID["yellow-lane"]
     assert label[10, 30] == CLASS_ID["duck"] and label[10, 36] == 0

@@ -2,13 +2,15 @@
 
 Frame i goes to map `maps[i % len(maps)]` and is rendered at a pose drawn with seed (seed, i): a point along
 the right lane of a random road tile, offset up to 8 cm from the lane centre and turned up to 0.35 rad from
-the lane direction (the spread a lane-following robot sees, including its mistakes). With domain
+the lane direction (the spread a lane-following robot sees, including its mistakes). On maps with objects,
+8 such poses are tried and the one that sees the most object pixels is kept, so obstacles are in view. With domain
 randomisation on, the simulator also varies lighting, textures and camera pose per episode. Labels come
 from the simulator's scene (nav/sim/labelpass.py), not from colours.
 """
 
 from __future__ import annotations
 
+import numpy as np
 from tqdm import tqdm
 
 from nav.sim.client import SimClient
@@ -16,6 +18,8 @@ from train import voc_writer
 
 MAX_OFFSET_M = 0.08
 MAX_HEADING_RAD = 0.35
+OBJECT_CANDIDATES = 8  # on maps with objects: poses tried per frame, the one seeing most object pixels kept
+OBJECT_CLASSES = (3, 4, 5)  # duckiebot, sign, duck
 
 
 def frame_seed(seed: int, index: int) -> int:
@@ -26,16 +30,29 @@ def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True
     """Yields (i, stem, rgb, label) for i = 0..n-1, map by map."""
     width = height * 4 // 3
     by_map = {m: [i for i in range(n) if i % len(maps) == k] for k, m in enumerate(maps)}
-    with tqdm(total=n, desc="sim frames", unit="frame") as bar:
+    bar = None  # created once the first simulator is up, so a start-up error is the only line printed
+    try:
         for name, indices in by_map.items():
             if not indices:
                 continue
             with SimClient(map_name=name, width=width, height=height, domain_rand=domain_rand, seed=seed) as sim:
+                bar = bar or tqdm(total=n, desc="sim frames", unit="frame")
+                tries = OBJECT_CANDIDATES if sim.objects() else 1
                 for i in indices:
                     sim.reset(seed=frame_seed(seed, i))  # new episode: new domain randomisation draw
-                    frame, _ = sim.sample_pose(frame_seed(seed, i), MAX_OFFSET_M, MAX_HEADING_RAD)
-                    yield i, f"{name}_{i:04d}", frame, sim.labels().astype("int32")
+                    best = None
+                    for t in range(tries):
+                        frame, _ = sim.sample_pose(frame_seed(seed, i) * OBJECT_CANDIDATES + t, MAX_OFFSET_M,
+                                                   MAX_HEADING_RAD)
+                        label = sim.labels().astype(np.int32)
+                        seen = int(np.isin(label, OBJECT_CLASSES).sum())
+                        if best is None or seen > best[0]:
+                            best = (seen, frame, label)
+                    yield i, f"{name}_{i:04d}", best[1], best[2]
                     bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def generate(args) -> dict:
@@ -44,6 +61,6 @@ def generate(args) -> dict:
     if args.resolution < 48 or args.resolution % 8:
         raise ValueError(f"--resolution must be a multiple of 8 and at least 48, got {args.resolution}")
     info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution,
-            "max_offset_m": MAX_OFFSET_M, "max_heading_rad": MAX_HEADING_RAD}
+            "max_offset_m": MAX_OFFSET_M, "max_heading_rad": MAX_HEADING_RAD, "object_candidates": OBJECT_CANDIDATES}
     samples = render_frames(args.maps, args.n, args.seed, args.resolution)
     return voc_writer.write_dataset(args.out, args.n, samples, seed=args.seed, overwrite=args.overwrite, info=info)

@@ -3,7 +3,7 @@
     OUT/class_names.txt                     _background_, yellow-lane, ... (id = line index)
     OUT/<split>/class_names.txt             the same, so every split is a complete labelme2voc output
     OUT/<split>/JPEGImages/<stem>.jpg
-    OUT/<split>/SegmentationClass/<stem>.npy          int32 (H, W) class ids, -1 = ignore
+    OUT/<split>/SegmentationClass/<stem>.npy          int8 (H, W) class ids, -1 = ignore
     OUT/<split>/SegmentationClassPNG/<stem>.png       the ids in the VOC colour map
     OUT/<split>/SegmentationClassVisualization/<stem>.jpg   image with the labels blended over it
     OUT/contact_sheet.png                   every visualisation, small, split by split
@@ -109,10 +109,10 @@ class _Writer:
         d = self.tmp / self.splits[index]
         bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         cv2.imwrite(str(d / "JPEGImages" / f"{stem}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        np.save(d / "SegmentationClass" / f"{stem}.npy", label.astype(np.int32))
+        np.save(d / "SegmentationClass" / f"{stem}.npy", label.astype(np.int8))  # ids -1..6
         cv2.imwrite(str(d / "SegmentationClassPNG" / f"{stem}.png"), cv2.cvtColor(colorize(label), cv2.COLOR_RGB2BGR))
         vis = cv2.cvtColor(overlay(rgb, label), cv2.COLOR_RGB2BGR)
-        cv2.imwrite(str(d / "SegmentationClassVisualization" / f"{stem}.jpg"), vis)
+        cv2.imwrite(str(d / "SegmentationClassVisualization" / f"{stem}.jpg"), vis, [cv2.IMWRITE_JPEG_QUALITY, 80])
         self.counts += np.bincount(np.where(label == IGNORE_ID, len(CLASS_NAMES), label).ravel(),
                                    minlength=len(CLASS_NAMES) + 1)
         self.written[self.splits[index]].append(stem)
@@ -123,11 +123,12 @@ class _Writer:
         freq = {name: float(c) / total for name, c in zip((*CLASS_NAMES, "__ignore__"), self.counts)}
         self.info |= {"splits": {s: len(v) for s, v in self.written.items()}, "class_pixel_frequency": freq}
         (self.tmp / "dataset.json").write_text(json.dumps(self.info, indent=2) + "\n")
-        cv2.imwrite(str(self.tmp / "contact_sheet.png"), contact_sheet(self.tmp, self.written))
+        sheet = contact_sheet(self.tmp, self.written)
+        cv2.imwrite(str(self.tmp / "contact_sheet.png"), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9])
         return self.info
 
 
-def contact_sheet(root: Path, written: dict[str, list[str]], cols: int = 10, width: int = 160) -> np.ndarray:
+def contact_sheet(root: Path, written: dict[str, list[str]], cols: int = 10, width: int = 128) -> np.ndarray:
     """BGR grid of every visualisation, titled with split/stem."""
     tiles = []
     for split in SPLITS:
