@@ -21,24 +21,10 @@ import cv2
 import numpy as np
 
 from vitjax.atomic_dir import atomic_directory
-from vitjax.classes import CLASS_NAMES, IGNORE_ID
+from vitjax.classes import CLASS_NAMES, IGNORE_ID, voc_colormap
 
 SPLITS = ("train", "val", "test")
 IGNORE_COLOUR = (224, 224, 192)  # VOC's "void" colour
-
-
-def voc_colormap(n: int = 256) -> np.ndarray:
-    """(n, 3) uint8 RGB, the PASCAL VOC palette (bit-interleaved class id)."""
-    cmap = np.zeros((n, 3), np.uint8)
-    for i in range(n):
-        c, r, g, b = i, 0, 0, 0
-        for j in range(8):
-            r |= ((c >> 0) & 1) << (7 - j)
-            g |= ((c >> 1) & 1) << (7 - j)
-            b |= ((c >> 2) & 1) << (7 - j)
-            c >>= 3
-        cmap[i] = (r, g, b)
-    return cmap
 
 
 def colorize(label: np.ndarray) -> np.ndarray:
