@@ -49,21 +49,16 @@ def test_missing_meta(tmp_path):
         vit.load(tmp_path / "d")
 
 
-def test_unknown_config_field(saved):
+@pytest.mark.parametrize(
+    "field, value, message",
+    [("dropout", 0.1, r"unknown fields: \['dropout'\]"), ("depth", 3, r"missing 12 keys: blocks\.2\.")],
+)
+def test_config_in_meta_that_the_params_do_not_match(saved, field, value, message):
     out, _, _ = saved
     meta = json.loads((out / "meta.json").read_text())
-    meta["config"]["dropout"] = 0.1
+    meta["config"][field] = value
     (out / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(backbone_store.BackboneFormatError, match=r"unknown fields: \['dropout'\]"):
-        vit.load(out)
-
-
-def test_depth_in_meta_that_the_params_do_not_have(saved):
-    out, _, _ = saved
-    meta = json.loads((out / "meta.json").read_text())
-    meta["config"]["depth"] = 3
-    (out / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(backbone_store.BackboneFormatError, match=r"missing 12 keys: blocks\.2\."):
+    with pytest.raises(backbone_store.BackboneFormatError, match=message):
         vit.load(out)
 
 
