@@ -20,5 +20,7 @@ def test_ci_runs_the_readme_test_command():
 
 def test_main_command_uses_bundled_files():
     cmd = readme_command("main-command")
-    for path in re.findall(r"--frame (\S+)", cmd):
-        assert (ROOT / path).is_file(), path
+    data = re.findall(r"--data (\S+)", cmd)
+    assert data, "the main job trains on a bundled dataset"
+    for path in data:
+        assert (ROOT / path / "class_names.txt").is_file(), path

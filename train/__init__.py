@@ -1,1 +1,1 @@
-"""Training: datasets, augmentations, optimisers and the `train.run` CLI (to come)."""
+"""Training: datasets (simulator, labelme, VOC), augmentations, optimisers, jitted steps and the CLIs."""

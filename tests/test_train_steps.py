@@ -1,0 +1,192 @@
+"""The train step against PyTorch (one head step, one finetune step), frozen backbone, and two fake devices."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import PARITY
+
+from convert import dino_names
+from train import steps
+from vitjax import heads, preprocess, segmenter, vit
+
+R = 32  # 4x4 patches
+C = 7
+
+
+def _batch(seed=0, b=2):
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, size=(b, R, R, 3), dtype=np.uint8)
+    labels = rng.integers(-1, C, size=(b, R // 8, R // 8)).astype(np.int32)
+    return images, labels
+
+
+def _torch_model(ref, head_params):
+    import torch
+
+    layers = []
+    names = sorted(head_params, key=int)
+    for i, name in enumerate(names):
+        k = np.asarray(head_params[name]["kernel"])
+        lin = torch.nn.Linear(*k.shape)
+        with torch.no_grad():
+            lin.weight.copy_(torch.from_numpy(k.T.copy()))
+            lin.bias.copy_(torch.from_numpy(np.array(head_params[name]["bias"])))
+        layers += [lin, torch.nn.ReLU()] if i < len(names) - 1 else [lin]
+    return torch.nn.Sequential(*layers, torch.nn.LogSoftmax(dim=-1))
+
+
+def _torch_loss(ref, head, images, labels):
+    import torch
+
+    x = torch.from_numpy(np.asarray(preprocess.normalize_uint8(images))).permute(0, 3, 1, 2).contiguous()
+    tokens, _ = ref(x)
+    b = images.shape[0]
+    feats = tokens[:, 1:].reshape(b, R // 8, R // 8, 384)
+    lp = head(feats)  # (B, h, w, C)
+    target = torch.from_numpy(labels).long()
+    return torch.nn.functional.nll_loss(lp.permute(0, 3, 1, 2).contiguous(), target, ignore_index=-1)
+
+
+@pytest.fixture()
+def setup():
+    torch = pytest.importorskip("torch")
+    from torch_dino_reference import random_reference
+
+    ref = random_reference(depth=1, seed=3)
+    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", C))
+    backbone = dino_names.from_dino({k: v.detach().numpy().copy() for k, v in ref.state_dict().items()}, cfg.vit)
+    params = {"backbone": backbone, "head": heads.init(jax.random.key(0), cfg.head)}
+    return torch, ref, cfg, params
+
+
+def _max_diff(jax_tree, torch_named):
+    return max(float(np.abs(np.asarray(jax_tree[k]) - v).max()) for k, v in torch_named.items())
+
+
+def test_head_step_matches_torch_adam(setup):
+    torch, ref, cfg, params = setup
+    images, labels = _batch(0)
+    head_t = _torch_model(ref, params["head"])
+    for p in ref.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(head_t.parameters(), lr=1e-3)
+    loss_t = _torch_loss(ref, head_t, images, labels)
+    loss_t.backward()
+    opt.step()
+
+    tx = steps.optimizer("head", params)
+    before = jax.tree.map(np.array, params)
+    step = steps.make_train_step(cfg, tx, "head")
+    state, out = step(steps.init_state(params, tx), jnp.asarray(images), jnp.asarray(labels))
+    rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
+    torch_head = {}
+    for i, name in enumerate(sorted(state["params"]["head"], key=int)):
+        torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
+        torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
+    diff = _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+    PARITY["train head step: loss rel"] = rel
+    PARITY["train head step: updated head params"] = diff
+    assert rel < 1e-5 and diff < 1e-5
+    moved = float(np.abs(np.asarray(state["params"]["head"]["0"]["kernel"]) - before["head"]["0"]["kernel"]).max())
+    assert moved > 5e-4  # an Adam step of lr 1e-3 really happened
+    for a, b in zip(jax.tree.leaves(state["params"]["backbone"]), jax.tree.leaves(before["backbone"])):
+        np.testing.assert_array_equal(np.asarray(a), b)  # frozen
+
+
+def test_finetune_step_matches_torch_adamw(setup):
+    torch, ref, cfg, params = setup
+    images, labels = _batch(1)
+    head_t = _torch_model(ref, params["head"])
+    named = list(ref.named_parameters()) + [(f"head.{n}", p) for n, p in head_t.named_parameters()]
+    decay = [p for n, p in named if p.ndim >= 2]  # DINO's get_params_groups rule
+    no_decay = [p for n, p in named if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay}, {"params": no_decay, "weight_decay": 0.0}], lr=1e-4,
+                            weight_decay=0.01)
+    loss_t = _torch_loss(ref, head_t, images, labels)
+    loss_t.backward()
+    opt.step()
+
+    init = dino_names.to_dino(params["backbone"])  # host copies: the step donates (deletes) its input state
+    grads = jax.grad(steps.loss_fn)(params, jnp.asarray(images), jnp.asarray(labels), cfg, False)
+    grads = dino_names.to_dino(grads["backbone"])
+    diff_g = max(float(np.abs(grads[k] - p.grad.numpy()).max()) for k, p in ref.named_parameters())
+    PARITY["train finetune step: backbone gradients"] = diff_g
+    assert diff_g < 1e-7
+    tx = steps.optimizer("finetune", params)
+    step = steps.make_train_step(cfg, tx, "finetune")
+    state, out = step(steps.init_state(params, tx), jnp.asarray(images), jnp.asarray(labels))
+    rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
+    back = dino_names.to_dino(state["params"]["backbone"])
+    diff_b = max(float(np.abs(back[k] - p.detach().numpy()).max()) for k, p in ref.named_parameters())
+    torch_head = {}
+    for i, name in enumerate(sorted(state["params"]["head"], key=int)):
+        torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
+        torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
+    diff_h = _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+    PARITY["train finetune step: loss rel"] = rel
+    PARITY["train finetune step: updated backbone params"] = diff_b
+    PARITY["train finetune step: updated head params"] = diff_h
+    assert rel < 1e-5 and diff_b < 1e-5 and diff_h < 1e-5
+    assert float(np.abs(back["blocks.0.attn.qkv.weight"] - init["blocks.0.attn.qkv.weight"]).max()) > 5e-5
+
+
+def test_weight_decay_mask_follows_dino():
+    cfg = vit.ViTConfig(depth=1)
+    params = {"backbone": vit.param_shapes_as_arrays(cfg),
+              "head": jax.tree.map(jnp.zeros, heads.param_shapes(heads.HeadConfig()),
+                                   is_leaf=lambda x: isinstance(x, tuple))}
+    mask = vit.flatten(steps.decay_mask(params))
+    assert mask["backbone.blocks.0.attn.qkv.kernel"] and mask["backbone.pos_embed"] and mask["head.0.kernel"]
+    assert not mask["backbone.blocks.0.norm1.scale"] and not mask["head.4.bias"] and not mask["backbone.norm.bias"]
+
+
+TWO_DEVICES = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from train import steps
+    from vitjax import heads, segmenter, vit
+    assert len(jax.devices()) == 2
+    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", 7))
+    k1, k2 = jax.random.split(jax.random.key(0))
+    params = {"backbone": vit.init(k1, cfg.vit), "head": heads.init(k2, cfg.head)}
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, size=(4, 32, 32, 3), dtype=np.uint8)
+    labels = rng.integers(-1, 7, size=(4, 4, 4)).astype(np.int32)
+    out = {}
+    for name, place in (("one", steps.Placement(None)), ("two", steps.Placement.create(batch_size=4))):
+        for phase in steps.PHASES:
+            tx = steps.optimizer(phase, params)
+            state = place.state(steps.init_state(jax.tree.map(jnp.copy, params), tx))  # the step donates it
+            step = steps.make_train_step(cfg, tx, phase)
+            losses = []
+            for _ in range(2):
+                batch = place.batch(images, labels)
+                state, m = step(state, *batch)
+                losses.append(float(m["loss"]))
+            total = float(sum(jnp.sum(x) for x in jax.tree.leaves(state["params"])))
+            out[name, phase] = {"losses": losses, "sum": total, "batch_devices": len(batch[0].sharding.device_set)}
+    json.dump({f"{k[0]}/{k[1]}": v for k, v in out.items()}, sys.stdout)
+""")
+
+
+def test_two_fake_devices_give_the_same_loss_as_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    for phase in steps.PHASES:
+        one, two = out[f"one/{phase}"], out[f"two/{phase}"]
+        assert one["batch_devices"] == 1 and two["batch_devices"] == 2  # really sharded over both devices
+        np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-6)
+        assert two["sum"] == pytest.approx(one["sum"], rel=1e-6)
+        PARITY[f"train {phase}: 2 devices vs 1, loss rel"] = max(
+            abs(a - b) / abs(b) for a, b in zip(two["losses"], one["losses"]))

@@ -1,0 +1,67 @@
+"""Time one train step per phase (and the eval step) at given resolutions, on whatever device jax sees.
+
+    python -m train.bench_steps --resolution 240 480 --blocks 3 [--batch-size 1] [--steps 5]
+
+Random backbone and data (timing does not depend on the weights); the first call (compilation) is excluded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train import steps
+from vitjax import heads, segmenter, vit
+
+
+def time_phase(phase, config, params, images, labels, n):
+    tx = steps.optimizer(phase, params)
+    step = steps.make_train_step(config, tx, phase)
+    state = steps.init_state(jax.tree.map(jnp.copy, params), tx)
+    state, m = step(state, images, labels)  # compile
+    jax.block_until_ready(m["loss"])
+    t0 = time.perf_counter()
+    for _ in range(n):
+        state, m = step(state, images, labels)
+    jax.block_until_ready(m["loss"])
+    return (time.perf_counter() - t0) / n
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.bench_steps", description=__doc__.split("\n")[0])
+    parser.add_argument("--resolution", type=int, nargs="+", default=[240, 480])
+    parser.add_argument("--blocks", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=5)
+    args = parser.parse_args(argv)
+    if any(r <= 0 or r % 8 for r in args.resolution) or not 1 <= args.blocks <= 12:
+        print("bench_steps: error: resolutions must be positive multiples of 8 and --blocks 1..12", file=sys.stderr)
+        return 2
+    config = segmenter.SegmenterConfig(vit.ViTConfig(depth=args.blocks), heads.HeadConfig("mlp", 7))
+    k1, k2 = jax.random.split(jax.random.key(0))
+    params = {"backbone": vit.init(k1, config.vit), "head": heads.init(k2, config.head)}
+    print(f"device {jax.devices()[0].device_kind}, {args.blocks} blocks, batch {args.batch_size}")
+    for r in args.resolution:
+        rng = np.random.default_rng(0)
+        images = jnp.asarray(rng.integers(0, 256, (args.batch_size, r, r, 3), dtype=np.uint8))
+        labels = jnp.asarray(rng.integers(0, 7, (args.batch_size, r // 8, r // 8)).astype(np.int32))
+        times = {p: time_phase(p, config, params, images, labels, args.steps) for p in steps.PHASES}
+        ev = jax.jit(lambda p, x: segmenter.log_probs(p, x, config))
+        jax.block_until_ready(ev(params, images))
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            out = ev(params, images)
+        jax.block_until_ready(out)
+        fwd = (time.perf_counter() - t0) / args.steps
+        print(f"{r}x{r}: head step {times['head'] * 1e3:.1f} ms, finetune step {times['finetune'] * 1e3:.1f} ms, "
+              f"forward {fwd * 1e3:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""The quality half of the paper's Table I: mIoU / mAcc / F1 of a trained run at several input resolutions.
+
+    python -m train.evaluate --run runs/cpu --data data/duckietown_sim --resolution 240 480 960 [--split test]
+
+The same weights run at every resolution R (the position embedding is resized); each score is against the
+split's masks downscaled to (R/8, R/8) with nearest-neighbour, over all pooled patches. Prints a table and
+writes JSON (default RUN/evaluate_<split>.json). Bad input: one line on stderr, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from train import loader as loader_lib
+from train import steps, voc_dataset
+from vitjax import backbone_store, metrics, segmenter
+
+EXIT_REFUSED = 2
+
+
+def evaluate(params, config, split, resolution: int, loader, place, batch_size: int = 1, eval_step=None,
+             keep: int = 0):
+    """Scores over every patch of `split` at `resolution`: {"macc", "miou", "f1", "acc", "loss", "patches"}.
+
+    With keep > 0 also returns the first `keep` (image, truth, prediction) triples (for predictions.png).
+    """
+    eval_step = eval_step or steps.make_eval_step(config)
+    c = config.head.num_classes
+    cm, total, count, shown = np.zeros((c, c), np.int64), 0.0, 0, []
+    for images, labels in loader.eval_batches(split, resolution, batch_size):
+        out = eval_step(params, *place.batch(images, labels))
+        cm += np.asarray(out["cm"], np.int64)
+        total += float(out["nll"])
+        count += int(out["count"])
+        if len(shown) < keep:
+            shown += list(zip(images, labels, np.asarray(out["pred"])))[: keep - len(shown)]
+    result = metrics.scores(cm) | {"loss": total / max(count, 1), "patches": int(cm.sum())}
+    return (result, shown) if keep else result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True, type=Path, help="a run directory of python -m train.run")
+    parser.add_argument("--data", required=True, type=Path, help="VOC-layout dataset directory")
+    parser.add_argument("--resolution", type=int, nargs="+", default=[240, 480, 960])
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--json", type=Path, default=None, help="output JSON (default RUN/evaluate_<split>.json)")
+    parser.add_argument("--workers", type=int, default=4)
+    args = parser.parse_args(argv)
+    try:
+        for r in args.resolution:
+            voc_dataset.check_resolution(r)
+        model = segmenter.load(args.run)
+        names = voc_dataset.read_class_names(args.data)
+        if list(names) != list(model.class_names):
+            raise voc_dataset.DatasetError(
+                f"{args.data}/class_names.txt {names} differs from the model's classes {list(model.class_names)}"
+            )
+        split = voc_dataset.load_split(args.data, args.split, len(names))
+    except (voc_dataset.DatasetError, segmenter.ModelFormatError, backbone_store.BackboneFormatError) as e:
+        print(f"evaluate: error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    loader = loader_lib.Loader(args.workers)
+    place = steps.Placement.create(1)
+    eval_step = steps.make_eval_step(model.config)
+    rows = {}
+    try:
+        for r in args.resolution:
+            rows[r] = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step)
+    finally:
+        loader.close()
+    print(f"{args.split} split, {len(split)} images, trained at {model.resolution}")
+    print(f"{'resolution':>10} {'patches':>9} {'mIoU':>7} {'mAcc':>7} {'F1':>7}")
+    for r, s in rows.items():
+        print(f"{r:>10} {s['patches']:>9} {s['miou']:>7.4f} {s['macc']:>7.4f} {s['f1']:>7.4f}")
+    out = args.json or args.run / f"evaluate_{args.split}.json"
+    report = {"run": str(args.run), "data": str(args.data), "split": args.split, "train_resolution": model.resolution,
+              "results": {str(r): s for r, s in rows.items()}}
+    Path(out).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

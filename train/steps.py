@@ -1,0 +1,131 @@
+"""Optimisers, the jitted train step over {"params", "opt"}, the eval step, and data-parallel placement.
+
+    params = {"backbone": <vit params>, "head": <head params>}   (vitjax.segmenter)
+    state  = {"params": params, "opt": optax state}
+
+Phases (REFERENCE.md "Segmentation model and training"):
+    head      Adam(1e-3) on the head; the backbone is frozen twice over: `optax.transforms.selective_transform`
+              gives it zero updates, and `stop_gradient` in the loss means no backbone gradient is computed
+              (XLA drops the backbone's backward pass: the step costs one forward + the head's backward).
+    finetune  AdamW(1e-4, weight_decay 0.01 = torch.optim.AdamW's default) on everything, decaying only >=2-D
+              arrays (DINO's rule: no decay on biases and other 1-D params); a fresh optimiser state.
+Loss: NLL of the per-patch log-softmax, mean over every patch of the batch whose label is not -1
+(torch.nn.NLLLoss(ignore_index=-1)).
+
+With more than one device, `Placement` shards the batch over a ("data",) mesh and replicates the state; jit
+inserts the gradient all-reduce. The result equals the single-device one (tests/test_train_steps.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from vitjax import segmenter
+
+PHASES = ("head", "finetune")
+LR = {"head": 1e-3, "finetune": 1e-4}
+WEIGHT_DECAY = 0.01
+
+
+def decay_mask(params):
+    """True for leaves that get weight decay: DINO's `get_params_groups` rule, every array with >= 2 dims
+    (kernels, cls_token, pos_embed); biases and LayerNorm scales (1-D) are not decayed."""
+    return jax.tree.map(lambda x: np.ndim(x) >= 2, params)
+
+
+def optimizer(phase: str, params, lr: float | None = None) -> optax.GradientTransformation:
+    lr = LR[phase] if lr is None else lr
+    if phase == "head":
+        freeze = {"backbone": jax.tree.map(lambda _: True, params["backbone"]),
+                  "head": jax.tree.map(lambda _: False, params["head"])}
+        return optax.transforms.selective_transform(optax.adam(lr), freeze_mask=freeze)
+    if phase == "finetune":
+        return optax.adamw(lr, weight_decay=WEIGHT_DECAY, mask=decay_mask(params))
+    raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+
+
+def nll(log_probs, labels):
+    """log_probs (B, h, w, C), labels (B, h, w) with -1 = ignore -> (sum of NLL, number of labelled patches)."""
+    valid = labels >= 0
+    picked = jnp.take_along_axis(log_probs, jnp.maximum(labels, 0)[..., None], axis=-1)[..., 0]
+    return -jnp.sum(jnp.where(valid, picked, 0.0)), jnp.sum(valid)
+
+
+def loss_fn(params, images, labels, config: segmenter.SegmenterConfig, freeze_backbone: bool):
+    if freeze_backbone:
+        params = {"backbone": jax.lax.stop_gradient(params["backbone"]), "head": params["head"]}
+    total, count = nll(segmenter.log_probs(params, images, config), labels)
+    return total / jnp.maximum(count, 1)
+
+
+def _train_step(state, images, labels, *, config, tx, freeze_backbone):
+    """images uint8 (B, R, R, 3), labels int32 (B, R/8, R/8) -> (new state, {"loss": scalar})."""
+    loss, grads = jax.value_and_grad(loss_fn)(state["params"], images, labels, config, freeze_backbone)
+    updates, opt = tx.update(grads, state["opt"], state["params"])
+    return {"params": optax.apply_updates(state["params"], updates), "opt": opt}, {"loss": loss}
+
+
+def make_train_step(config: segmenter.SegmenterConfig, tx, phase: str):
+    """The jitted step; the state argument is donated (its buffers are reused for the new state)."""
+    step = functools.partial(_train_step, config=config, tx=tx, freeze_backbone=phase == "head")
+    return jax.jit(step, donate_argnums=0)
+
+
+def init_state(params, tx):
+    return {"params": params, "opt": tx.init(params)}
+
+
+def _eval_step(params, images, labels, *, config):
+    """-> {"cm": (C, C) confusion counts, "nll": summed NLL, "count": labelled patches, "pred": (B, h, w)}."""
+    lp = segmenter.log_probs(params, images, config)  # (B, h, w, C)
+    total, count = nll(lp, labels)
+    c = config.head.num_classes
+    pred = jnp.argmax(lp, axis=-1)
+    valid = labels >= 0
+    flat = jnp.where(valid, labels * c + pred, 0).reshape(-1)
+    cm = jnp.bincount(flat, weights=valid.reshape(-1).astype(jnp.int32), length=c * c).reshape(c, c)
+    return {"cm": cm, "nll": total, "count": count, "pred": pred.astype(jnp.int32)}
+
+
+def make_eval_step(config: segmenter.SegmenterConfig):
+    return jax.jit(functools.partial(_eval_step, config=config))
+
+
+@dataclasses.dataclass
+class Placement:
+    """Where arrays live: one device, or a ("data",) mesh with the batch sharded and the state replicated."""
+
+    mesh: jax.sharding.Mesh | None
+
+    @classmethod
+    def create(cls, batch_size: int, devices=None) -> "Placement":
+        devices = jax.devices() if devices is None else devices
+        n = len(devices)
+        if n > 1 and batch_size % n == 0:
+            auto = (jax.sharding.AxisType.Auto,)  # sharding propagated by XLA, not typed in the program
+            return cls(jax.make_mesh((n,), ("data",), axis_types=auto, devices=devices))
+        return cls(None)
+
+    @property
+    def num_devices(self) -> int:
+        return 1 if self.mesh is None else self.mesh.size
+
+    def state(self, tree):
+        if self.mesh is None:
+            return jax.device_put(tree)
+        return jax.device_put(tree, NamedSharding(self.mesh, P()))
+
+    def batch(self, *arrays):
+        """Shard the leading (batch) axis over the mesh; an eval batch not divisible by it stays replicated."""
+        if self.mesh is None:
+            return tuple(jax.device_put(a) for a in arrays)
+        n = self.mesh.size
+        spec = lambda a: P("data") if a.shape[0] % n == 0 else P()  # noqa: E731
+        return tuple(jax.device_put(a, NamedSharding(self.mesh, spec(a))) for a in arrays)

@@ -1,0 +1,81 @@
+"""One compiled function per camera frame: resize, normalise, ViT, head, class map, controller.
+
+    import vitjax
+    from vitjax import nav
+    pilot = nav.pilot(vitjax.load("runs/cpu"), task="lane", resolution=240)
+    phi = nav.initial_state()
+    for frame in camera:                       # (480, 640, 3) uint8 RGB
+        phi, out = nav.step(pilot, frame, phi)  # out["v"], out["omega"]: the wheel command
+
+`segment_and_steer(params, frame, phi, config)` is the pure function; everything static (resolution, task,
+class weights, gains, controller form, model architecture) is in the hashable `NavConfig`, so `step`
+compiles once per camera shape and never leaves the device inside a frame. See vitjax/controller.py for the
+controller and its sign convention (positive omega turns left).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from vitjax import controller, image_resize, preprocess, segmenter
+
+
+@dataclasses.dataclass(frozen=True)
+class NavConfig:
+    model: segmenter.SegmenterConfig
+    controller: controller.ControllerConfig
+    resolution: int  # square network input R; the class map is (R/8, R/8)
+
+    def __post_init__(self):
+        if self.resolution <= 0 or self.resolution % self.model.vit.patch_size:
+            raise ValueError(f"resolution must be a positive multiple of 8, got {self.resolution}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Pilot:
+    """Model params plus the static configuration: what `step` takes as its `params`."""
+
+    params: dict
+    config: NavConfig
+
+
+def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None = None, **controller_args) -> Pilot:
+    """A Pilot from a loaded model (vitjax.load); resolution defaults to the model's training resolution."""
+    cfg = controller.ControllerConfig(task=task, **controller_args)
+    return Pilot(model.params, NavConfig(model.config, cfg, int(resolution or model.resolution)))
+
+
+def initial_state():
+    """phi = 0: the integrating controller's steering state (unused by the proportional form)."""
+    return jnp.zeros((), jnp.float32)
+
+
+def segment_and_steer(params, frame, phi, config: NavConfig):
+    """frame (H, W, 3) uint8 RGB at camera resolution, phi () float32 -> (phi_next, out).
+
+    out: class_map (R/8, R/8) int32, left/right weighted masks, left_energy, right_energy, steer, v, omega,
+    hand_pixels (see controller.steer)."""
+    r = config.resolution
+    resized = image_resize.resize_linear(frame, (r, r))  # (R, R, 3) uint8, as cv2 INTER_LINEAR
+    images = preprocess.normalize_uint8(resized)[None]  # (1, R, R, 3)
+    class_map = segmenter.predict(params, images, config.model)[0]  # (R/8, R/8)
+    phi_next, out = controller.steer(class_map, phi, config.controller)
+    out["class_map"] = class_map
+    return phi_next, out
+
+
+_compiled = jax.jit(segment_and_steer, static_argnums=3)
+
+
+def step(params, frame, phi):
+    """The robot loop's entry point: `params` is a Pilot (or a loaded model: lane task at its resolution)."""
+    p = params if isinstance(params, Pilot) else pilot(params)
+    return _compiled(p.params, frame, phi, p.config)
+
+
+def compiled_cache_size() -> int:
+    """How many variants of the per-frame function have been compiled (1 in a steady robot loop)."""
+    return _compiled._cache_size()
