@@ -69,3 +69,10 @@ def test_damaged_params_checkpoint(saved):
             f.write_bytes(b"garbage")
     with pytest.raises(backbone_store.BackboneFormatError, match="cannot read"):
         vit.load(out)
+
+
+def test_relative_paths(saved, monkeypatch):
+    """Users type relative paths (runs/backbone); orbax itself wants absolute ones."""
+    out, _, config = saved
+    monkeypatch.chdir(out.parent)
+    assert vit.load(out.name)[1] == config

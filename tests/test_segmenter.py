@@ -31,7 +31,7 @@ def test_forward_is_backbone_then_head(params):
     np.testing.assert_array_equal(np.asarray(pred), np.asarray(lp).argmax(-1))
 
 
-def test_save_load_round_trip(params, tmp_path):
+def test_save_load_round_trip(params, tmp_path, monkeypatch):
     run = tmp_path / "run"
     segmenter.save(run / "model", params, CFG, ("a", "b", "c"), 32, {"phase": "head"})
     for where in (run, run / "model"):  # a run directory or its model/ directory
@@ -44,6 +44,8 @@ def test_save_load_round_trip(params, tmp_path):
     segmenter.save(run / "model", params, CFG, ("a", "b", "c"), 64, {})  # replaces the old one whole
     assert vitjax.load(run).resolution == 64
     assert sorted(p.name for p in run.iterdir()) == ["model"]
+    monkeypatch.chdir(tmp_path)
+    assert vitjax.load("run").resolution == 64  # a relative path, as users type it
 
 
 def test_refusals(params, tmp_path):

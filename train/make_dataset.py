@@ -26,7 +26,7 @@ def run_labelme(args) -> dict:
     paths = labelme_import.find_annotations(args.in_dir)
 
     def samples():
-        for i, path in enumerate(tqdm(paths, desc="labelme", unit="file")):
+        for i, path in enumerate(tqdm(paths, desc="labelme", unit="file", disable=not sys.stderr.isatty())):
             rgb, label = labelme_import.read_annotation(path)
             yield i, path.stem, rgb, label
 

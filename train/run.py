@@ -113,7 +113,8 @@ def train_phase(phase, phase_index, cfg, model_cfg, params, data, loader, place,
     epochs = cfg.epochs(phase)
     offset = sum(cfg.epochs(p) for p in cfg.phases[:phase_index]) * n_steps
     for epoch in range(start + 1, epochs + 1):
-        bar = tqdm(total=n_steps, desc=f"{phase} {epoch}/{epochs}", unit="step", leave=False)
+        bar = tqdm(total=n_steps, desc=f"{phase} {epoch}/{epochs}", unit="step", leave=False,
+                   disable=not sys.stderr.isatty())  # logs get the per-epoch line below
         t0, losses = time.perf_counter(), []
         batches = loader.train_epoch(data["train"], cfg.resolution, cfg.batch_size, (cfg.seed, phase_index), epoch,
                                      cfg.epoch_size)

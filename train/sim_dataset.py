@@ -10,6 +10,8 @@ from the simulator's scene (nav/sim/labelpass.py), not from colours.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from tqdm import tqdm
 
@@ -36,7 +38,7 @@ def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True
             if not indices:
                 continue
             with SimClient(map_name=name, width=width, height=height, domain_rand=domain_rand, seed=seed) as sim:
-                bar = bar or tqdm(total=n, desc="sim frames", unit="frame")
+                bar = bar or tqdm(total=n, desc="sim frames", unit="frame", disable=not sys.stderr.isatty())
                 tries = OBJECT_CANDIDATES if sim.objects() else 1
                 for i in indices:
                     sim.reset(seed=frame_seed(seed, i))  # new episode: new domain randomisation draw

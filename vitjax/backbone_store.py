@@ -119,7 +119,7 @@ def load(path) -> tuple[dict, vit.ViTConfig]:
     if not (path / "params").is_dir():
         raise BackboneFormatError(f"{path} has no params/ checkpoint")
     try:
-        params = ocp.v1.load(path / "params")
+        params = ocp.v1.load((path / "params").absolute())  # orbax wants absolute paths
     except Exception as e:  # orbax raises many types for a damaged checkpoint; report it on one line
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise BackboneFormatError(f"cannot read {path / 'params'}: {first}") from None

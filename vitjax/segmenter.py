@@ -120,7 +120,7 @@ def load(run_dir) -> Segmenter:
         raise ModelFormatError(f"{model_dir / 'model.json'} has an invalid config: {e}") from None
     expected = vit.flatten({"backbone": vit.param_shapes(config.vit), "head": heads.param_shapes(config.head)})
     try:
-        params = ocp.v1.load(model_dir / "params")  # numpy leaves; checked below, then put on the device
+        params = ocp.v1.load((model_dir / "params").absolute())  # numpy leaves; checked below, then put on the device
     except Exception as e:  # orbax raises many types for a damaged checkpoint
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ModelFormatError(f"cannot read {model_dir / 'params'}: {first}") from None
