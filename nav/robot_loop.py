@@ -6,7 +6,7 @@ Every tick: take the newest frame, run the policy (one compiled call), send (v, 
   - the frame has the wrong shape, dtype, or NaN/Inf values;
   - the policy raises, or returns a non-finite command.
 (0, 0) is also the last command sent, whatever ends the loop: end of input, Ctrl-C (SIGINT), SIGTERM or
-an error. Per-frame latency (frame in -> command out) is recorded.
+an error. Per-frame latency (frame in -> command ready) is recorded.
 """
 
 from __future__ import annotations
@@ -69,8 +69,8 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
             if not (math.isfinite(v) and math.isfinite(omega)):
                 stop(f"model error: non-finite command ({v}, {omega})")
                 continue
+            stats["latencies_s"].append(time.monotonic() - t0)  # frame in -> command ready
             wheels.send(v, omega)
-            stats["latencies_s"].append(time.monotonic() - t0)
             stats["frames"] += 1
             if stopped_for is not None:
                 log("driving again")
