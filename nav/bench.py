@@ -60,7 +60,7 @@ def _frame():
     return cv2.resize(rgb, (640, 480), interpolation=cv2.INTER_LINEAR)
 
 
-def row_vitjax(depth: int, r: int, reps: int) -> dict:
+def row_vitjax(depth: int, r: int, reps: int, compute_dtype: str | None = None) -> dict:
     import jax
 
     from vitjax import heads, nav, segmenter, vit
@@ -69,7 +69,7 @@ def row_vitjax(depth: int, r: int, reps: int) -> dict:
     key = jax.random.key(0)
     params = {"backbone": vit.init(key, cfg.vit), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
     model = segmenter.Segmenter(params, cfg, tuple(range(7)), r, {})
-    pilot = nav.pilot(model, task="lane", resolution=r)
+    pilot = nav.pilot(model, task="lane", resolution=r, compute_dtype=compute_dtype)
     frame, phi = jax.device_put(_frame()), nav.initial_state()
     t0 = time.perf_counter()
     jax.block_until_ready(nav.step(pilot, frame, phi))
@@ -150,12 +150,16 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--no-torch", action="store_true", help="vitjax rows only")
     parser.add_argument("--torch-960", action="store_true", help="also run PyTorch at 960 (~21 GB)")
+    parser.add_argument("--bf16", action="store_true", help="also time vitjax with bf16 matmuls (f32 accumulation)")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--row", nargs=3, metavar=("FRAMEWORK", "DEPTH", "R"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.row:
         fw, depth, r = args.row[0], int(args.row[1]), int(args.row[2])
-        print(json.dumps((row_vitjax if fw == "vitjax" else row_torch)(depth, r, args.reps)))
+        if fw == "torch":
+            print(json.dumps(row_torch(depth, r, args.reps)))
+        else:
+            print(json.dumps(row_vitjax(depth, r, args.reps, "bfloat16" if fw == "vitjax-bf16" else None)))
         return 0
     bad = [r for r in args.resolutions if r <= 0 or r % 8] + [d for d in args.depths if not 1 <= d <= 12]
     if bad or args.reps < 1:
@@ -164,11 +168,13 @@ def main(argv=None) -> int:
         return 2
     rows = []
     print(f"{'model':9s} {'R':>4s} {'patches':>7s} {'params':>10s} {'vitjax im/s':>12s} {'torch im/s':>11s} "
-          f"{'ratio':>6s} {'jax RSS MB':>10s} {'torch RSS MB':>12s} {'GFLOP/s':>8s} {'matmul':>7s}")
+          f"{'ratio':>6s} {'jax RSS MB':>10s} {'torch RSS MB':>12s} {'GFLOP/s':>8s} {'matmul':>7s} {'bf16 im/s':>9s}")
     for depth in args.depths:
         for r in args.resolutions:
             row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
                    "output": r // 8, "patches": (r // 8) ** 2, "vitjax": _run_row("vitjax", depth, r, args.reps)}
+            if args.bf16:
+                row["vitjax-bf16"] = _run_row("vitjax-bf16", depth, r, args.reps)
             if not args.no_torch and (r < 960 or args.torch_960):
                 row["torch"] = _run_row("torch", depth, r, args.reps)
             j, t = row["vitjax"], row.get("torch", {})
@@ -179,9 +185,10 @@ def main(argv=None) -> int:
             print(f"{row['model']:9s} {r:4d} {row['patches']:7d} {fmt(j, 'params', ',d'):>10s} "
                   f"{fmt(j, 'images_per_s', '.2f'):>12s} {fmt(t, 'images_per_s', '.2f'):>11s} "
                   f"{fmt(row, 'ratio', '.2f'):>6s} {fmt(j, 'peak_rss_mb', '.0f'):>10s} "
-                  f"{fmt(t, 'peak_rss_mb', '.0f'):>12s} {fmt(j, 'gflops', '.1f'):>8s} {fmt(j, 'matmul_gflops', '.1f'):>7s}",
+                  f"{fmt(t, 'peak_rss_mb', '.0f'):>12s} {fmt(j, 'gflops', '.1f'):>8s} {fmt(j, 'matmul_gflops', '.1f'):>7s} "
+                  f"{fmt(row.get('vitjax-bf16', {}), 'images_per_s', '.2f'):>9s}",
                   flush=True)
-            for fw in ("vitjax", "torch"):
+            for fw in ("vitjax", "vitjax-bf16", "torch"):
                 if "error" in row.get(fw, {}):
                     print(f"  {fw}: {row[fw]['error']}", flush=True)
     report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),

@@ -25,6 +25,8 @@ def main(argv=None) -> int:
     parser.add_argument("--task", choices=("lane", "obstacles"), default="lane")
     parser.add_argument("--resolution", type=int, default=None, help="network input R (default: training R)")
     parser.add_argument("--form", choices=("proportional", "integrating"), default="proportional")
+    parser.add_argument("--compute-dtype", choices=("bfloat16",), default=None,
+                        help="ViT matmuls in bf16 with f32 accumulation (faster on CPUs with AVX512-BF16/AMX)")
     parser.add_argument("--rate", type=float, default=15.0, help="loop rate in Hz")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
@@ -39,7 +41,8 @@ def main(argv=None) -> int:
         if args.rate <= 0:
             raise ValueError(f"--rate must be positive, got {args.rate}")
         model = vitjax.load(args.run)
-        pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form)
+        pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
+                                  compute_dtype=args.compute_dtype)
         source = frame_sources.open_source(args.source)
     except (ValueError, SimError) as e:  # SourceError, ModelFormatError, bad config
         print(f"nav.run: error: {e}", file=sys.stderr)

@@ -14,39 +14,41 @@ Two paths with the same numbers (every query row is computed by the same operati
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
+
+from vitjax import matmul
 
 
-def dense_attention(q, k, v, *, return_probs: bool, precision=None):
+def dense_attention(q, k, v, *, return_probs: bool, precision=None, dtype=None):
     """softmax(q k^T / sqrt(head_dim)) v, exactly as DINO's `Attention.forward` orders it.
 
     q: (B, Nq, H, Dh), k, v: (B, N, H, Dh). Returns (out (B, Nq, H, Dh), probs (B, H, Nq, N) or None).
     """
     scale = q.shape[-1] ** -0.5  # 1/8 for head_dim 64: a power of two, so where it is applied is exact
-    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, precision=precision) * scale  # (B, H, Nq, N)
+    logits = matmul.einsum("bqhd,bkhd->bhqk", q, k, precision=precision, dtype=dtype) * scale  # (B, H, Nq, N)
     probs = jax.nn.softmax(logits, axis=-1)
-    out = jnp.einsum("bhqk,bkhd->bqhd", probs, v, precision=precision)
+    out = matmul.einsum("bhqk,bkhd->bqhd", probs, v, precision=precision, dtype=dtype)
     return out, (probs if return_probs else None)
 
 
-def chunked_attention(q, k, v, *, chunk: int, precision=None):
+def chunked_attention(q, k, v, *, chunk: int, precision=None, dtype=None):
     """Query-chunked attention, equal to `dense_attention` row by row. q, k, v: (B, N, H, Dh)."""
     b, n, h, d = q.shape
     n_chunks = -(-n // chunk)
-    qp = jnp.pad(q, ((0, 0), (0, n_chunks * chunk - n), (0, 0), (0, 0)))
+    qp = jax.numpy.pad(q, ((0, 0), (0, n_chunks * chunk - n), (0, 0), (0, 0)))
     qc = qp.reshape(b, n_chunks, chunk, h, d).swapaxes(0, 1)  # (n_chunks, B, chunk, H, Dh)
 
     @jax.checkpoint  # backward recomputes each block's scores instead of storing all of them
     def block(qi):
-        return dense_attention(qi, k, v, return_probs=False, precision=precision)[0]
+        return dense_attention(qi, k, v, return_probs=False, precision=precision, dtype=dtype)[0]
 
     out = jax.lax.map(block, qc)  # (n_chunks, B, chunk, H, Dh)
     return out.swapaxes(0, 1).reshape(b, n_chunks * chunk, h, d)[:, :n]
 
 
-def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | None = None, precision=None):
+def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | None = None, precision=None,
+                         dtype=None):
     """The attention every block uses: chunked when `chunk` is set, the sequence is longer than it, and no
     probabilities are asked for; dense otherwise. See `dense_attention` for shapes."""
     if chunk and q.shape[1] > chunk and not return_probs:
-        return chunked_attention(q, k, v, chunk=chunk, precision=precision), None
-    return dense_attention(q, k, v, return_probs=return_probs, precision=precision)
+        return chunked_attention(q, k, v, chunk=chunk, precision=precision, dtype=dtype), None
+    return dense_attention(q, k, v, return_probs=return_probs, precision=precision, dtype=dtype)

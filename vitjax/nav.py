@@ -42,10 +42,15 @@ class Pilot:
     config: NavConfig
 
 
-def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None = None, **controller_args) -> Pilot:
-    """A Pilot from a loaded model (vitjax.load); resolution defaults to the model's training resolution."""
+def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None = None,
+          compute_dtype: str | None = None, **controller_args) -> Pilot:
+    """A Pilot from a loaded model (vitjax.load); resolution defaults to the model's training resolution;
+    compute_dtype="bfloat16" runs the ViT's matmuls in bf16 with f32 accumulation (vitjax/matmul.py)."""
     cfg = controller.ControllerConfig(task=task, **controller_args)
-    return Pilot(model.params, NavConfig(model.config, cfg, int(resolution or model.resolution)))
+    model_cfg = model.config
+    if compute_dtype is not None:
+        model_cfg = dataclasses.replace(model_cfg, vit=dataclasses.replace(model_cfg.vit, compute_dtype=compute_dtype))
+    return Pilot(model.params, NavConfig(model_cfg, cfg, int(resolution or model.resolution)))
 
 
 def initial_state():

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vitjax import attention as attention_lib
+from vitjax import matmul
 from vitjax import pos_embed as pos_embed_lib
 
 
@@ -46,10 +47,14 @@ class ViTConfig:
     # Query-block size of the memory-efficient attention, used when a sequence is longer than it (None: always
     # dense). The last block's attention probabilities, when requested, always come from the dense path.
     attention_chunk: int | None = 256
+    # Matmul inputs in bfloat16 with float32 accumulation and outputs (vitjax/matmul.py); None = float32.
+    compute_dtype: str | None = None
 
     def __post_init__(self):
         if not 1 <= self.depth <= 12:
             raise ValueError(f"depth must be 1..12 for ViT-S/8, got {self.depth}")
+        if self.compute_dtype not in matmul.COMPUTE_DTYPES:
+            raise ValueError(f"compute_dtype must be one of {matmul.COMPUTE_DTYPES}, got {self.compute_dtype!r}")
         if self.dim % self.num_heads:
             raise ValueError(f"dim {self.dim} is not divisible by num_heads {self.num_heads}")
 
@@ -144,8 +149,8 @@ def unflatten(flat):
     return tree
 
 
-def _dense(p, x, precision):
-    return jnp.einsum("...i,io->...o", x, p["kernel"], precision=precision) + p["bias"]
+def _dense(p, x, config):
+    return matmul.einsum("...i,io->...o", x, p["kernel"], precision=config.precision, dtype=config.compute_dtype) + p["bias"]
 
 
 def _layer_norm(p, x, eps):
@@ -163,24 +168,24 @@ def _patch_embed(p, images, config):
     x = images.reshape(b, h // s, s, w // s, s, c).transpose(0, 1, 3, 2, 4, 5)  # (B, gh, gw, 8, 8, 3)
     x = x.reshape(b, h // s, w // s, s * s * c)  # (B, gh, gw, 192), (ky, kx, c) order = kernel's HWI order
     kernel = p["kernel"].reshape(s * s * c, config.dim)
-    return jnp.einsum("bhwk,kd->bhwd", x, kernel, precision=config.precision) + p["bias"]
+    return matmul.einsum("bhwk,kd->bhwd", x, kernel, precision=config.precision, dtype=config.compute_dtype) + p["bias"]
 
 
 def _block(p, x, config, return_attention):
     """Pre-norm block: x + attn(norm1(x)), then x + mlp(norm2(x)). x: (B, N, 384)."""
     b, n, d = x.shape
-    prec = config.precision
     y = _layer_norm(p["norm1"], x, config.ln_eps)
-    qkv = _dense(p["attn"]["qkv"], y, prec)  # (B, N, 1152), laid out as (3, heads, head_dim)
+    qkv = _dense(p["attn"]["qkv"], y, config)  # (B, N, 1152), laid out as (3, heads, head_dim)
     qkv = qkv.reshape(b, n, 3, config.num_heads, config.head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
     out, probs = attention_lib.multi_head_attention(
-        q, k, v, return_probs=return_attention, chunk=config.attention_chunk, precision=prec
+        q, k, v, return_probs=return_attention, chunk=config.attention_chunk, precision=config.precision,
+        dtype=config.compute_dtype,
     )
-    x = x + _dense(p["attn"]["proj"], out.reshape(b, n, d), prec)
+    x = x + _dense(p["attn"]["proj"], out.reshape(b, n, d), config)
     y = _layer_norm(p["norm2"], x, config.ln_eps)
-    y = jax.nn.gelu(_dense(p["mlp"]["fc1"], y, prec), approximate=False)  # exact (erf) GELU, like nn.GELU
-    x = x + _dense(p["mlp"]["fc2"], y, prec)
+    y = jax.nn.gelu(_dense(p["mlp"]["fc1"], y, config), approximate=False)  # exact (erf) GELU, like nn.GELU
+    x = x + _dense(p["mlp"]["fc2"], y, config)
     return x, probs
 
 

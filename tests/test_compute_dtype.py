@@ -1,0 +1,31 @@
+"""bfloat16 matmul inputs with float32 accumulation: close to float32 on a fixed input."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from convert import dino_names
+from vitjax import vit
+
+
+def test_bf16_tokens_close_to_f32(reference):
+    sd = {k: v.numpy() for k, v in reference.state_dict().items()}
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((1, 96, 128, 3)).astype(np.float32))
+    f = jax.jit(vit.apply, static_argnums=2)
+    for depth in (1, 3):
+        c32 = vit.ViTConfig(depth=depth)
+        cbf = dataclasses.replace(c32, compute_dtype="bfloat16")
+        p = dino_names.from_dino(sd, c32)
+        a, b = f(p, x, c32), f(p, x, cbf)
+        assert b.dtype == jnp.float32
+        rel = float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
+        assert 1e-5 < rel <= 1e-2, rel  # really reduced precision, and still within 1% (measured ~0.4%)
+        assert float(jnp.abs(a - b).max()) <= 0.1
+
+
+def test_unknown_compute_dtype():
+    with pytest.raises(ValueError, match="compute_dtype must be one of"):
+        vit.ViTConfig(compute_dtype="float16")

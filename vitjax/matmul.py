@@ -1,0 +1,19 @@
+"""The one einsum every matmul of the model goes through: float32, or bfloat16 inputs with float32 results.
+
+On CPUs with AVX512-BF16/AMX a bf16 x bf16 -> f32 matmul is several times faster than f32 (measured here:
+(3601, 384) x (384, 1536) 74 ms in f32, 12 ms in bf16 with f32 output), while bf16 outputs would be slower and
+lose accuracy. Everything that is not a matmul (LayerNorm, softmax, GELU, residuals) stays float32.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+COMPUTE_DTYPES = (None, "bfloat16")
+
+
+def einsum(spec: str, a, b, *, precision=None, dtype: str | None = None):
+    if dtype is None:
+        return jnp.einsum(spec, a, b, precision=precision)
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype), precision=precision,
+                      preferred_element_type=jnp.float32)
