@@ -10,6 +10,7 @@ writes JSON (default RUN/evaluate_<split>.json). Bad input: one line on stderr, 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -51,6 +52,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="test")
     parser.add_argument("--json", type=Path, default=None, help="output JSON (default RUN/evaluate_<split>.json)")
     parser.add_argument("--workers", type=int, default=4)
+    parser.add_argument("--compute-dtype", choices=("bfloat16",), default=None,
+                        help="also score with bf16 matmuls and report the share of patches predicted as in float32")
     args = parser.parse_args(argv)
     try:
         for r in args.resolution:
@@ -69,15 +72,29 @@ def main(argv=None) -> int:
     place = steps.Placement.create(1)
     eval_step = steps.make_eval_step(model.config)
     rows = {}
+    low = None
+    if args.compute_dtype:
+        low = dataclasses.replace(model.config, vit=dataclasses.replace(model.config.vit, compute_dtype=args.compute_dtype))
     try:
         for r in args.resolution:
-            rows[r] = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step)
+            if low is None:
+                rows[r] = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step)
+                continue
+            rows[r], shown = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step,
+                                      keep=len(split))
+            low_scores, low_shown = evaluate(model.params, low, split, r, loader, place, keep=len(split))
+            same = sum(int((a[2] == b[2]).sum()) for a, b in zip(shown, low_shown))  # (image, truth, pred)
+            rows[r][args.compute_dtype] = low_scores | {"agreement_with_float32": same / low_scores["patches"]}
     finally:
         loader.close()
     print(f"{args.split} split, {len(split)} images, trained at {model.resolution}")
     print(f"{'resolution':>10} {'patches':>9} {'mIoU':>7} {'mAcc':>7} {'F1':>7}")
     for r, s in rows.items():
         print(f"{r:>10} {s['patches']:>9} {s['miou']:>7.4f} {s['macc']:>7.4f} {s['f1']:>7.4f}")
+        if args.compute_dtype:
+            b = s[args.compute_dtype]
+            print(f"{args.compute_dtype:>10} {b['patches']:>9} {b['miou']:>7.4f} {b['macc']:>7.4f} {b['f1']:>7.4f}"
+                  f"  same class as float32 on {100 * b['agreement_with_float32']:.2f}% of patches")
     out = args.json or args.run / f"evaluate_{args.split}.json"
     report = {"run": str(args.run), "data": str(args.data), "split": args.split, "train_resolution": model.resolution,
               "results": {str(r): s for r, s in rows.items()}}
