@@ -1,0 +1,311 @@
+"""Lane geometry, infraction detection and lap counting for closed-loop evaluation (no simulator needed).
+
+    track = Track.from_map("nav/sim/maps/vitjax_loop.yaml")
+    s, u = track.project(x, z)             # arclength along the loop (m), lateral offset from the road axis
+    x, z, a = track.lane_pose(s, +1)       # right-lane centre pose, driving the outer (+1) or inner (-1) loop
+    minor = MinorDetector(track, +1, allow_yellow=False); event = minor.update(t, x, z, angle)
+    major = MajorDetector(contact_is_minor=False); reason = major.update(t, info, progress)
+
+Geometry (map files of nav/sim/maps): every road tile is written KIND/D with D the heading (N/E/S/W) of a
+robot driving it counter-clockwise = the outer loop; x grows with the tile column, z with the row, heading
+a points along (cos a, -sin a). For progress and recovery poses the road axis is a closed polyline:
+straight tiles through the tile centre, curves as quarter circles of radius 0.5 tile around the corner
+shared by the entry and exit edges; the outer loop drives at u = +0.2 tile (0.117 m, right of the axis),
+the inner one at -0.2 (the simulator's lane curves bulge a little in curves; recovery snaps onto them).
+
+Painted lines, measured on gym-duckietown's 'photos' tile textures (labelpass.tile_classes, 512 px per
+tile; what the camera and the labels see): straight tiles have the white tape at 0.912..1.0 of the width
+(middle 0.456 tile from the axis) and the yellow dashes on the axis. Curves bulge outward: around the
+corner, the middles of the yellow, outer-white and inner-white lines lie at the radii of CURVE_LINES
+(tile units, by angle from the nearer tile edge; symmetric about 45 degrees). A footprint CROSSES a line
+when a corner of the 0.13 x 0.18 m body (true width, not the simulator's 0.15 m collision buffer; the
+geometric centre is 0.024 m behind the axle point) passes the middle of the painted line, i.e. a wheel
+is on it. A corner on a tile that is not the robot's road (off the road, or another stretch of it across
+a hairpin) has crossed the white line.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import yaml
+
+HEADINGS = {"N": (0, -1), "E": (1, 0), "S": (0, 1), "W": (-1, 0)}  # (dx, dz) in tile units
+LANE_OFFSET = 0.2  # lane centre from the road axis, tiles (gym-duckietown's Bezier curves)
+STRAIGHT_WHITE = 0.456  # middle of the white tape from the road axis, tiles
+# Radii (tiles) of the middles of the painted lines around a curve's corner at 0, 5, .., 45 degrees from
+# the nearer edge (median radius of the texture's line texels in a 5-degree wedge; inner white: its outer
+# edge, 95th percentile, minus half the 0.044-tile tape width).
+CURVE_THETA = np.arange(0.0, 46.0, 5.0)
+CURVE_LINES = {
+    "yellow": np.array([0.510, 0.513, 0.516, 0.521, 0.533, 0.545, 0.557, 0.569, 0.579, 0.586]),
+    "white_out": np.array([0.949, 0.953, 0.962, 0.980, 1.003, 1.016, 1.033, 1.059, 1.087, 1.090]),
+    "white_in": np.array([0.084, 0.079, 0.072, 0.067, 0.063, 0.060, 0.057, 0.057, 0.056, 0.055]),
+}
+ROBOT_WIDTH, ROBOT_LENGTH = 0.13, 0.18
+CENTRE_AHEAD = 0.066 - ROBOT_LENGTH / 2  # geometric centre relative to the axle point cur_pos (m)
+
+
+class MapError(ValueError):
+    """A map file that cannot be turned into one closed loop (one-line message)."""
+
+
+def _left(d):
+    return (d[1], -d[0])  # E -> N -> W -> S: +90 degrees, counter-clockwise seen from above
+
+
+def _right(d):
+    return (-d[1], d[0])
+
+
+def heading_angle(dx: float, dz: float) -> float:
+    return math.atan2(-dz, dx)
+
+
+@dataclasses.dataclass
+class Track:
+    """The road axis of a one-loop map as a closed polyline in metres, ordered along the outer loop."""
+
+    points: np.ndarray  # (n, 2) polyline vertices (x, z), m; segment i runs points[i] -> points[i+1 mod n]
+    tiles: list  # [(i, j, turn)] in outer-loop order, turn "straight" | "left" | "right" (outer direction)
+    tile_size: float
+    grid: tuple  # (width, height) in tiles
+    cells: dict = dataclasses.field(default_factory=dict)  # (i, j) -> (index in tiles, turn, d_in, d_out)
+
+    @classmethod
+    def from_map(cls, path: str, per_tile: int = 24) -> "Track":
+        try:
+            with open(path) as fh:
+                spec = yaml.safe_load(fh)
+            rows, size = spec["tiles"], float(spec.get("tile_size", 0.585))
+        except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+            raise MapError(f"cannot read map {path}: {' '.join(str(e).split())[:200]}") from None
+        kinds = {}
+        for j, row in enumerate(rows):
+            for i, cell in enumerate(row):
+                kind, _, d = str(cell).strip().partition("/")
+                if kind.startswith(("straight", "curve")):
+                    if d not in HEADINGS:
+                        raise MapError(f"{path}: road tile ({i}, {j}) {cell!r} has no driving heading /N/E/S/W")
+                    kinds[(i, j)] = (kind, HEADINGS[d])
+        if not kinds:
+            raise MapError(f"{path}: no road tiles")
+        start = min(kinds, key=lambda c: (c[1], c[0]))
+        order, pts, cell, cells = [], [], start, {}
+        while True:
+            kind, d_in = kinds[cell]
+            turn = {"curve_left": "left", "curve_right": "right"}.get(kind, "straight")
+            d_out = _left(d_in) if turn == "left" else _right(d_in) if turn == "right" else d_in
+            c = np.array([cell[0] + 0.5, cell[1] + 0.5])
+            p0, p1 = c - 0.5 * np.array(d_in), c + 0.5 * np.array(d_out)
+            t = np.arange(per_tile) / per_tile
+            if turn == "straight":
+                seg = p0 + t[:, None] * (p1 - p0)
+            else:  # quarter circle around the corner shared by the entry and exit edges
+                o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)
+                e0, e1 = (p0 - o) / 0.5, (p1 - o) / 0.5
+                ang = t * math.pi / 2
+                seg = o + 0.5 * (np.cos(ang)[:, None] * e0 + np.sin(ang)[:, None] * e1)
+            cells[cell] = (len(order), turn, d_in, d_out)
+            order.append((cell[0], cell[1], turn))
+            pts.append(seg)
+            cell = (cell[0] + d_out[0], cell[1] + d_out[1])
+            if cell == start:
+                break
+            if cell not in kinds or len(order) > len(kinds):
+                raise MapError(f"{path}: the road leaving tile {order[-1][:2]} does not close into a loop")
+        if len(order) != len(kinds):
+            raise MapError(f"{path}: {len(kinds) - len(order)} road tiles are not on the loop")
+        width = max(len(r) for r in rows)
+        return cls(np.concatenate(pts) * size, order, size, (width, len(rows)), cells)
+
+    # ---- queries ----------------------------------------------------------------------------------
+    @property
+    def _segments(self):
+        a = self.points
+        b = np.roll(a, -1, axis=0)
+        lengths = np.linalg.norm(b - a, axis=1)
+        return a, b, lengths, np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+
+    @property
+    def length(self) -> float:
+        return float(self._segments[2].sum())
+
+    def project(self, x: float, z: float) -> tuple[float, float]:
+        """(s, u): arclength (m, 0..length) of the nearest axis point along the outer loop, and the signed
+        lateral offset (m, + = right of the outer driving direction)."""
+        a, b, lengths, cum = self._segments
+        p = np.array([x, z], float)
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / lengths**2, 0.0, 1.0)
+        q = a + t[:, None] * ab
+        k = int(np.argmin(np.linalg.norm(p - q, axis=1)))
+        tangent = ab[k] / lengths[k]
+        u = float(np.dot(p - q[k], _right(tangent)))
+        return float(cum[k] + t[k] * lengths[k]), u
+
+    def lane_pose(self, s: float, direction: int) -> tuple[float, float, float]:
+        """Lane-centre pose (x, z, angle) at arclength s; direction +1 = outer loop, -1 = inner loop."""
+        a, b, lengths, cum = self._segments
+        s = s % self.length
+        k = int(np.searchsorted(cum, s, side="right") - 1)
+        tangent = (b[k] - a[k]) / lengths[k]
+        q = a[k] + (s - cum[k]) * tangent
+        q = q + direction * LANE_OFFSET * self.tile_size * np.array(_right(tangent))
+        d = direction * tangent
+        return float(q[0]), float(q[1]), heading_angle(d[0], d[1])
+
+    def road_coords(self, x: float, z: float, home=None):
+        """Painted-line frame of the tile under (x, z): (u, white_right, white_left) in metres, u = signed
+        offset from the middle of the yellow line (+ = right of the outer driving direction), the whites'
+        middles at white_right > 0 and white_left < 0. None when the tile is not road, or (given `home`,
+        the robot's own tile) not home or its neighbour along the loop."""
+        cell = (int(x // self.tile_size), int(z // self.tile_size))
+        if cell not in self.cells:
+            return None
+        k, turn, d_in, d_out = self.cells[cell]
+        if home is not None and home in self.cells:
+            gap = abs(k - self.cells[home][0])
+            if min(gap, len(self.tiles) - gap) > 1:
+                return None
+        p = np.array([x, z]) / self.tile_size
+        c = np.array(cell) + 0.5
+        if turn == "straight":
+            u, right, left = float(np.dot(p - c, _right(d_in))), STRAIGHT_WHITE, -STRAIGHT_WHITE
+        else:
+            o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)  # the corner the road turns around
+            v = p - o
+            phi = math.degrees(math.atan2(abs(np.dot(v, d_in)), abs(np.dot(v, d_out))))  # 0 at entry edge
+            theta = min(phi, 90.0 - phi)
+            r = float(np.hypot(*v))
+            ry, ro, ri = (float(np.interp(theta, CURVE_THETA, CURVE_LINES[n])) for n in
+                          ("yellow", "white_out", "white_in"))
+            if turn == "left":  # right of the outer direction = outward
+                u, right, left = r - ry, ro - ry, ri - ry
+            else:
+                u, right, left = ry - r, ry - ri, ry - ro
+        t = self.tile_size
+        return u * t, right * t, left * t
+
+
+class Progress:
+    """Unwrapped progress (m) along the driving direction; laps = progress // length."""
+
+    def __init__(self, track: Track, direction: int, s0: float):
+        self.track, self.direction, self.s, self.value = track, direction, s0, 0.0
+
+    def update(self, s: float) -> float:
+        half = self.track.length / 2
+        delta = (s - self.s + half) % self.track.length - half  # shortest way round
+        self.s = s
+        self.value += self.direction * delta
+        return self.value
+
+    @property
+    def laps(self) -> int:
+        return int(self.value // self.track.length)
+
+
+def footprint(x: float, z: float, angle: float) -> np.ndarray:
+    """(4, 2) world (x, z) corners of the robot body whose axle point is at (x, z), heading `angle`."""
+    f = np.array([math.cos(angle), -math.sin(angle)])
+    r = np.array([math.sin(angle), math.cos(angle)])  # right of the heading
+    c = np.array([x, z]) + CENTRE_AHEAD * f
+    return np.array([c + sf * ROBOT_LENGTH / 2 * f + sr * ROBOT_WIDTH / 2 * r
+                     for sf in (1, -1) for sr in (1, -1)])
+
+
+class MinorDetector:
+    """Counts line crossings of a robot driving `direction` (+1 outer, -1 inner) on `track`, one per
+    excursion: an excursion starts when a body corner passes the middle of the white line on the robot's
+    side or of the yellow line (unless allow_yellow: then the far white line), and ends only once every
+    corner is back inside by `hysteresis` m, so jitter on a line counts once. An excursion that turns into
+    a major infraction is not also a minor one (call `cancel()`)."""
+
+    def __init__(self, track: Track, direction: int, allow_yellow: bool = False, hysteresis: float = 0.01):
+        self.track, self.direction = track, direction
+        self.allow_yellow, self.hysteresis = allow_yellow, hysteresis
+        self.count, self.open = 0, None
+
+    def margin(self, x: float, z: float, angle: float) -> float:
+        """Smallest distance (m) from a body corner to a forbidden line; negative = crossing it."""
+        home = (int(x // self.track.tile_size), int(z // self.track.tile_size))
+        worst = math.inf
+        for cx, cz in footprint(x, z, angle):
+            rc = self.track.road_coords(cx, cz, home)
+            if rc is None:
+                return -1.0  # past the white line, off the robot's road
+            u, right, left = rc
+            if self.direction < 0:  # mirror: the robot's right is the outer direction's left
+                u, right, left = -u, -left, -right
+            worst = min(worst, right - u, u - left if self.allow_yellow else u)
+        return worst
+
+    def update(self, t: float, x: float, z: float, angle: float):
+        """-> 'line' when an excursion starts (counted), else None."""
+        m = self.margin(x, z, angle)
+        if self.open is None and m < 0:
+            self.open = t
+            self.count += 1
+            return "line"
+        if self.open is not None and m > self.hysteresis:
+            self.open = None
+        return None
+
+    def cancel(self) -> None:
+        """The open excursion became a major infraction: it is not also a minor one."""
+        if self.open is not None:
+            self.count -= 1
+            self.open = None
+
+
+class MajorDetector:
+    """Major infractions (a human would step in): off the road, collision, stuck.
+
+    - off-road: info['on_road'] false (a wheel or the front point off the drivable tiles);
+    - collision: with contact_is_minor (obstacle scene) a contact that clears within `contact_s` seconds
+      is light (-> 'contact', minor); one lasting longer is major. Otherwise any collision is major;
+    - stuck: progress has not reached a new maximum (+`stuck_m`) for `stuck_s` seconds (blocked, spinning
+      or driving the wrong way).
+    update() returns 'off-road' | 'collision' | 'stuck' (major), 'contact' (minor) or None. A major
+    latches: nothing more is reported until restart() (the harness recovers the robot, then restarts)."""
+
+    def __init__(self, contact_is_minor: bool = False, contact_s: float = 0.5, stuck_s: float = 4.0,
+                 stuck_m: float = 0.05):
+        self.contact_is_minor, self.contact_s = contact_is_minor, contact_s
+        self.stuck_s, self.stuck_m = stuck_s, stuck_m
+        self.count = self.contacts = 0
+        self.restart(0.0, 0.0)
+
+    def restart(self, t: float, progress: float) -> None:
+        """After a recovery (or at the start): fresh contact and stuck clocks."""
+        self.contact_since, self.latched = None, False
+        self.best, self.best_t = progress, t
+
+    def update(self, t: float, info: dict, progress: float):
+        reason = None if self.latched else self._check(t, info, progress)
+        if reason not in (None, "contact"):
+            self.count += 1
+            self.latched = True
+        return reason
+
+    def _check(self, t, info, progress):
+        if progress > self.best + self.stuck_m:
+            self.best, self.best_t = progress, t
+        if not info.get("on_road", True):
+            return "off-road"
+        if info.get("collision"):
+            if not self.contact_is_minor:
+                return "collision"
+            if self.contact_since is None:
+                self.contact_since = t
+            elif t - self.contact_since > self.contact_s:
+                return "collision"
+        elif self.contact_since is not None:
+            self.contact_since = None
+            self.contacts += 1
+            return "contact"
+        if t - self.best_t > self.stuck_s:
+            return "stuck"
+        return None
