@@ -71,6 +71,15 @@ def _max_diff(jax_tree, torch_named):
     return max(float(np.abs(np.asarray(jax_tree[k]) - v).max()) for k, v in torch_named.items())
 
 
+def _head_diff(state, head_t):
+    """Max abs difference between our updated head and torch's nn.Sequential head (Linear at 0, 2, 4)."""
+    torch_head = {}
+    for i, name in enumerate(sorted(state["params"]["head"], key=int)):
+        torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
+        torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
+    return _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+
+
 def test_head_step_matches_torch_adam(setup):
     torch, ref, cfg, params = setup
     images, labels = _batch(0)
@@ -87,11 +96,7 @@ def test_head_step_matches_torch_adam(setup):
     step = steps.make_train_step(cfg, tx, "head")
     state, out = step(steps.init_state(params, tx), jnp.asarray(images), jnp.asarray(labels))
     rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
-    torch_head = {}
-    for i, name in enumerate(sorted(state["params"]["head"], key=int)):
-        torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
-        torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
-    diff = _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+    diff = _head_diff(state, head_t)
     PARITY["train head step: loss rel"] = rel
     PARITY["train head step: updated head params"] = diff
     assert rel < 1e-5 and diff < 1e-5
@@ -126,11 +131,7 @@ def test_finetune_step_matches_torch_adamw(setup):
     rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
     back = dino_names.to_dino(state["params"]["backbone"])
     diff_b = max(float(np.abs(back[k] - p.detach().numpy()).max()) for k, p in ref.named_parameters())
-    torch_head = {}
-    for i, name in enumerate(sorted(state["params"]["head"], key=int)):
-        torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
-        torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
-    diff_h = _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+    diff_h = _head_diff(state, head_t)
     PARITY["train finetune step: loss rel"] = rel
     PARITY["train finetune step: updated backbone params"] = diff_b
     PARITY["train finetune step: updated head params"] = diff_h

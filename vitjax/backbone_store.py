@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from vitjax import vit
+from vitjax import json_record, vit
 from vitjax.atomic_dir import atomic_directory
 
 FORMAT = "vitjax.backbone"
@@ -84,18 +84,8 @@ def save(out_dir, params: dict, config: vit.ViTConfig, source: dict, *, overwrit
 
 
 def read_meta(path) -> dict:
-    meta_path = Path(path) / "meta.json"
-    if not meta_path.is_file():
-        raise BackboneFormatError(f"{path} is not a vitjax backbone directory: {meta_path.name} is missing")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BackboneFormatError(f"{meta_path} is not valid JSON: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise BackboneFormatError(f"{meta_path} is not a {FORMAT} file")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise BackboneFormatError(f"{meta_path}: unsupported format_version {meta.get('format_version')!r}")
-    return meta
+    missing = f"{path} is not a vitjax backbone directory: meta.json is missing"
+    return json_record.read(Path(path) / "meta.json", FORMAT, FORMAT_VERSION, BackboneFormatError, missing)
 
 
 def config_from_meta(meta: dict) -> vit.ViTConfig:

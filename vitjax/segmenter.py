@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vitjax import backbone_store, heads, preprocess, vit
+from vitjax import backbone_store, heads, json_record, preprocess, vit
 from vitjax.atomic_dir import atomic_directory
 
 FORMAT = "vitjax.segmenter"
@@ -95,16 +95,8 @@ def save(out_dir, params, config: SegmenterConfig, class_names, resolution: int,
 
 
 def _read_meta(model_dir: Path) -> dict:
-    path = model_dir / "model.json"
-    if not path.is_file():
-        raise ModelFormatError(f"{model_dir} holds no trained model (no model.json; has training finished?)")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ModelFormatError(f"{path} is not valid JSON: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-        raise ModelFormatError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file")
-    return meta
+    missing = f"{model_dir} holds no trained model (no model.json; has training finished?)"
+    return json_record.read(model_dir / "model.json", FORMAT, FORMAT_VERSION, ModelFormatError, missing)
 
 
 def load(run_dir) -> Segmenter:
