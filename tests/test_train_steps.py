@@ -191,3 +191,11 @@ def test_two_fake_devices_give_the_same_loss_as_one():
         assert two["sum"] == pytest.approx(one["sum"], rel=1e-6)
         PARITY[f"train {phase}: 2 devices vs 1, loss rel"] = max(
             abs(a - b) / abs(b) for a, b in zip(two["losses"], one["losses"]))
+
+
+def test_bench_steps_tiny_with_torch(capsys):
+    from train import bench_steps
+
+    assert bench_steps.main(["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch"]) == 0
+    out = capsys.readouterr().out
+    assert "32x32: head step" in out and out.count("patches/s, ratio") == 2

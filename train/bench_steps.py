@@ -1,8 +1,11 @@
 """Time one train step per phase (and the eval step) at given resolutions, on whatever device jax sees.
 
-    python -m train.bench_steps --resolution 240 480 --blocks 3 [--batch-size 1] [--steps 5]
+    python -m train.bench_steps --resolution 240 480 --blocks 3 [--batch-size 1] [--steps 5] [--torch]
 
 Random backbone and data (timing does not depend on the weights); the first call (compilation) is excluded.
+--torch also times the same steps in PyTorch (the reference ViT of tests/torch_dino_reference.py + an
+nn.Sequential MLP head, NLL; head phase: backbone under no_grad, Adam on the head; finetune: AdamW on all), in
+the same process and thread count, and prints patches/s of both and their ratio.
 """
 
 from __future__ import annotations
@@ -32,12 +35,47 @@ def time_phase(phase, config, params, images, labels, n):
     return (time.perf_counter() - t0) / n
 
 
+def time_torch(phase, blocks, images, labels, n):
+    """Seconds per PyTorch train step of `phase` on uint8 NHWC `images` and (B, R/8, R/8) `labels`."""
+    from pathlib import Path
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from torch_dino_reference import VisionTransformer
+
+    backbone = VisionTransformer(depth=blocks)
+    head = torch.nn.Sequential(torch.nn.Linear(384, 200), torch.nn.ReLU(), torch.nn.Linear(200, 100),
+                               torch.nn.ReLU(), torch.nn.Linear(100, 7), torch.nn.LogSoftmax(-1))
+    params = list(head.parameters()) + (list(backbone.parameters()) if phase == "finetune" else [])
+    opt = torch.optim.Adam(params, 1e-3) if phase == "head" else torch.optim.AdamW(params, 1e-4)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = (torch.from_numpy(np.array(images)).permute(0, 3, 1, 2).float() / 255 - mean) / std
+    y = torch.from_numpy(np.array(labels)).long().reshape(-1)
+
+    def one():
+        with torch.set_grad_enabled(phase == "finetune"):
+            tokens, _ = backbone(x)
+        loss = torch.nn.functional.nll_loss(head(tokens[:, 1:].reshape(-1, 384)), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    one()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        one()
+    return (time.perf_counter() - t0) / n
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.bench_steps", description=__doc__.split("\n")[0])
     parser.add_argument("--resolution", type=int, nargs="+", default=[240, 480])
     parser.add_argument("--blocks", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--torch", action="store_true", help="also time the PyTorch reference train steps")
     args = parser.parse_args(argv)
     if any(r <= 0 or r % 8 for r in args.resolution) or not 1 <= args.blocks <= 12:
         print("bench_steps: error: resolutions must be positive multiples of 8 and --blocks 1..12", file=sys.stderr)
@@ -60,6 +98,12 @@ def main(argv=None) -> int:
         fwd = (time.perf_counter() - t0) / args.steps
         print(f"{r}x{r}: head step {times['head'] * 1e3:.1f} ms, finetune step {times['finetune'] * 1e3:.1f} ms, "
               f"forward {fwd * 1e3:.1f} ms")
+        if args.torch:
+            patches = args.batch_size * (r // 8) ** 2
+            for phase in steps.PHASES:
+                t = time_torch(phase, args.blocks, images, labels, args.steps)
+                print(f"  {phase}: vitjax {patches / times[phase]:,.0f} patches/s, torch {patches / t:,.0f} patches/s, "
+                      f"ratio {t / times[phase]:.2f}")
     return 0
 
 
