@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     r = args.resolution
     images = jnp.asarray(prepare(rgb, r))
-    forward = jax.jit(lambda p, x: vit.apply(p, x, config, return_attention=True))
+    forward = jax.jit(lambda p, x: vit.apply(p, x, config, return_attention="cls"))
     t0 = time.perf_counter()
     tokens, attn = jax.block_until_ready(forward(params, images))
     compile_s = time.perf_counter() - t0
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
 
     print(f"backbone: ViT-S/8, {config.depth} blocks, {vit.param_count(params):,} parameters ({args.backbone})")
     print(f"frame {rgb.shape[1]}x{rgb.shape[0]} -> input {tuple(images.shape)}")
-    print(f"tokens {tuple(tokens.shape)}, patch features {tuple(features.shape)}, last attention {tuple(attn.shape)}")
+    print(f"tokens {tuple(tokens.shape)}, patch features {tuple(features.shape)}, CLS attention {tuple(attn.shape)}")
     print(f"first call (compile + run) {compile_s:.2f} s, then {run_s * 1e3:.1f} ms per frame on {jax.devices()[0]}")
     resized = cv2.resize(rgb, (r, r), interpolation=cv2.INTER_LINEAR)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ def test_writes_attention_sheet(backbone, tmp_path, capsys):
     assert show_attention.main(["--backbone", str(backbone), "--frame", str(FRAME), "--resolution", "64",
                                 "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "tokens (1, 65, 384), patch features (1, 8, 8, 384), last attention (1, 6, 65, 65)" in text
+    assert "tokens (1, 65, 384), patch features (1, 8, 8, 384), CLS attention (1, 6, 65)" in text
     sheet = cv2.imread(str(out))
     assert sheet.shape == (2 * 64, 4 * 64, 3)  # input, mean, 6 heads
 

@@ -147,3 +147,14 @@ def test_parity_without_attention_uses_chunked_path(size, reference, converted):
     err = float(np.abs(np.asarray(tokens) - ref_tokens.numpy()).max())
     PARITY[f"vit depth  3 {h}x{w} tokens (chunked attention)"] = err
     assert err <= 1e-4
+
+
+def test_cls_attention_row_equals_the_full_matrix_row():
+    config = vit.ViTConfig(depth=2, attention_chunk=16)  # 1 + 48 tokens: the chunked path runs
+    params = vit.init(jax.random.key(5), config)
+    images = jax.random.normal(jax.random.key(6), (2, 48, 64, 3))
+    tokens_full, full = vit.apply(params, images, config, return_attention=True)
+    tokens_cls, row = vit.apply(params, images, config, return_attention="cls")
+    assert row.shape == (2, 6, 49)
+    np.testing.assert_allclose(np.asarray(row), np.asarray(full[:, :, 0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tokens_cls), np.asarray(tokens_full), atol=1e-5)

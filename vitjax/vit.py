@@ -179,9 +179,13 @@ def _block(p, x, config, return_attention):
     qkv = qkv.reshape(b, n, 3, config.num_heads, config.head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
     out, probs = attention_lib.multi_head_attention(
-        q, k, v, return_probs=return_attention, chunk=config.attention_chunk, precision=config.precision,
+        q, k, v, return_probs=return_attention is True, chunk=config.attention_chunk, precision=config.precision,
         dtype=config.compute_dtype,
     )
+    if return_attention == "cls":  # only the CLS query's row, recomputed: (B, heads, 1 + N), no (N, N) matrix
+        _, cls_probs = attention_lib.dense_attention(q[:, :1], k, v, return_probs=True, precision=config.precision,
+                                                     dtype=config.compute_dtype)
+        probs = cls_probs[:, :, 0]
     x = x + _dense(p["attn"]["proj"], out.reshape(b, n, d), config)
     y = _layer_norm(p["norm2"], x, config.ln_eps)
     y = jax.nn.gelu(_dense(p["mlp"]["fc1"], y, config), approximate=False)  # exact (erf) GELU, like nn.GELU
@@ -198,12 +202,14 @@ def check_image_shape(shape, config: ViTConfig):
         raise ValueError(f"image height and width must be positive multiples of {s}, got {h}x{w}")
 
 
-def apply(params, images, config: ViTConfig, *, return_attention: bool = False):
+def apply(params, images, config: ViTConfig, *, return_attention: bool | str = False):
     """Tokens after the final norm, (B, 1 + H/8 * W/8, 384); CLS first, then patches in row-major order.
 
     `images`: float32 (B, H, W, 3), already normalised with the ImageNet mean/std; H, W multiples of 8.
     With `return_attention=True` returns `(tokens, attn)`, attn the last block's softmax attention
-    (B, heads, 1 + N, 1 + N); attention probabilities are not kept for any other block.
+    (B, heads, 1 + N, 1 + N); attention probabilities are not kept for any other block. With
+    `return_attention="cls"` attn is only the CLS token's row (B, heads, 1 + N), all that attention maps need,
+    and every block keeps the memory-efficient path (960x960 fits in < 2 GB).
     """
     check_image_shape(images.shape, config)
     b, h, w, _ = images.shape
@@ -215,7 +221,7 @@ def apply(params, images, config: ViTConfig, *, return_attention: bool = False):
     attn = None
     for i in range(config.depth):
         last = i == config.depth - 1
-        x, probs = _block(params["blocks"][str(i)], x, config, return_attention and last)
+        x, probs = _block(params["blocks"][str(i)], x, config, return_attention if last else False)
         if probs is not None:
             attn = probs
     x = _layer_norm(params["norm"], x, config.ln_eps)
