@@ -54,7 +54,7 @@ def test_refusals(params, tmp_path):
     segmenter.save(tmp_path / "m", params, CFG, ("a", "b", "c"), 32, {})
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta | {"format_version": 9}))
-    with pytest.raises(segmenter.ModelFormatError, match="unsupported format_version 9 \(this is v1\)"):
+    with pytest.raises(segmenter.ModelFormatError, match=r"unsupported format_version 9 \(this is v1\)"):
         vitjax.load(tmp_path / "m")
     meta["head"]["num_classes"] = 5  # the stored params have 3
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
