@@ -18,15 +18,27 @@ def test_chunked_equals_dense(n, chunk):
     assert float(jnp.abs(chunked - dense).max()) <= 1e-5
 
 
-def test_chunked_gradients_equal_dense():
-    keys = jax.random.split(jax.random.key(0), 3)
-    q, k, v = (jax.random.normal(kk, (1, 50, 2, 8)) for kk in keys)
-    loss_d = lambda q, k, v: jnp.sum(jnp.sin(attention.dense_attention(q, k, v, return_probs=False)[0]))
-    loss_c = lambda q, k, v: jnp.sum(jnp.sin(attention.chunked_attention(q, k, v, chunk=16)))
+@pytest.mark.parametrize("n, chunk", [(50, 16), (65, 13), (37, 64), (901, 256)])
+def test_chunked_gradients_equal_dense(n, chunk):
+    """The hand-written flash backward (padded last block included) equals autodiff through dense attention."""
+    keys = jax.random.split(jax.random.key(n), 4)
+    q, k, v = (jax.random.normal(kk, (2, n, 3, 16)) for kk in keys[:3])
+    w = jax.random.normal(keys[3], q.shape)
+    loss_d = lambda q, k, v: jnp.sum(jnp.sin(attention.dense_attention(q, k, v, return_probs=False)[0]) * w)
+    loss_c = lambda q, k, v: jnp.sum(jnp.sin(attention.chunked_attention(q, k, v, chunk=chunk)) * w)
     gd = jax.grad(loss_d, argnums=(0, 1, 2))(q, k, v)
-    gc = jax.grad(loss_c, argnums=(0, 1, 2))(q, k, v)
+    gc = jax.jit(jax.grad(loss_c, argnums=(0, 1, 2)))(q, k, v)
     for a, b in zip(gd, gc):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5)
+
+
+@pytest.mark.parametrize("n, chunk, expected", [(3601, 256, (15, 241)), (901, 256, (4, 226)), (100, 128, (1, 100)),
+                                                (14401, 256, (57, 253)), (64, 64, (1, 64))])
+def test_balanced_blocks(n, chunk, expected):
+    n_blocks, size = attention.balanced_blocks(n, chunk)
+    assert (n_blocks, size) == expected
+    assert size <= chunk and n_blocks * size >= n > (n_blocks - 1) * size
 
 
 def test_dispatch():

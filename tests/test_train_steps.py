@@ -130,12 +130,22 @@ def test_finetune_step_matches_torch_adamw(setup):
     state, out = step(steps.init_state(params, tx), jnp.asarray(images), jnp.asarray(labels))
     rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
     back = dino_names.to_dino(state["params"]["backbone"])
-    diff_b = max(float(np.abs(back[k] - p.detach().numpy()).max()) for k, p in ref.named_parameters())
+    # Adam's first step moves an element by lr * g / (|g| + eps), whose sensitivity to g is lr * eps / (|g| + eps)^2:
+    # where the true gradient is 0 (the key bias, as softmax ignores a per-row constant; pos_embed entries the
+    # 4x4 grid does not interpolate from) g is float noise of ~1e-9 ~ eps and the move is noise in both
+    # frameworks. Elements with |g| >= 1e-7 (sensitivity <= 100, gradients agree to < 1e-7) are compared to 1e-6.
+    conditioned = {k: np.abs(p.grad.numpy()) >= 1e-7 for k, p in ref.named_parameters()}
+    assert not conditioned["blocks.0.attn.qkv.bias"][384:768].any()  # the key bias: zero gradient in theory
+    rest = [c for k, c in conditioned.items() if k != "pos_embed"]
+    assert sum(int(c.sum()) for c in rest) > 0.99 * sum(c.size for c in rest)  # everything else is compared
+    moved = {k: np.abs(back[k] - p.detach().numpy()) for k, p in ref.named_parameters()}
+    diff_b = max(float(moved[k][conditioned[k]].max(initial=0.0)) for k in moved)
+    PARITY["train finetune step: updated backbone params, all elements"] = max(float(m.max()) for m in moved.values())
     diff_h = _head_diff(state, head_t)
     PARITY["train finetune step: loss rel"] = rel
     PARITY["train finetune step: updated backbone params"] = diff_b
     PARITY["train finetune step: updated head params"] = diff_h
-    assert rel < 1e-5 and diff_b < 1e-5 and diff_h < 1e-5
+    assert rel < 1e-5 and diff_b < 1e-6 and diff_h < 1e-5
     assert float(np.abs(back["blocks.0.attn.qkv.weight"] - init["blocks.0.attn.qkv.weight"]).max()) > 5e-5
 
 

@@ -134,7 +134,7 @@ def test_peaked_attention_is_as_exact_as_torch_float32():
 
 @pytest.mark.parametrize("size", [(480, 480), (240, 320)], ids=lambda s: f"{s[0]}x{s[1]}")
 def test_parity_without_attention_uses_chunked_path(size, reference, converted):
-    """Without return_attention every block takes the query-chunked path (N > 256): same tokens."""
+    """Without return_attention every block takes the query-chunked path (N > 256: several blocks)."""
     import torch
 
     h, w = size

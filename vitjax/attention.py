@@ -3,59 +3,140 @@
 Callers pass q, k, v as (B, N, heads, head_dim) and get (B, N, heads, head_dim) back; softmax probabilities
 (B, heads, N, N) are returned only on request (the last block, for attention maps).
 
-Two paths with the same numbers (every query row is computed by the same operations):
-- dense: one (B, heads, N, N) score matrix. Needed when the probabilities are returned.
-- query-chunked: queries in blocks of `chunk` rows against all keys, one block at a time (`lax.map`), each
-  block rematerialised in the backward pass; peak memory is (B, heads, chunk, N) instead of (B, heads, N, N)
-  (at 960x960, 14,401 tokens: 88 MB instead of 5 GB per layer). The last block is zero-padded queries,
-  whose rows are dropped: keys are never padded, so no masking is needed.
+Both paths work head-major ((B, H, N, Dh), transposed once) so every score block is two plain batched
+matmuls, and fold the 1/sqrt(head_dim) scale into q (1/8 for head_dim 64: a power of two, so the scores are
+bit-for-bit those of DINO's `(q @ k^T) * scale`):
+- dense: one (B, H, N, N) score matrix. Needed when the probabilities are returned.
+- query-chunked: queries in equal blocks of at most `chunk` rows against all keys, one block at a time
+  (`lax.map`); peak memory is (B, H, chunk, N) instead of (B, H, N, N) (at 960x960, 14,401 tokens: 88 MB
+  instead of 5 GB per layer). Blocks are balanced (3,601 tokens with chunk 256: 15 blocks of 241, not 14 of 256
+  and a nearly empty one); the last block is zero-padded queries whose rows are dropped. Keys are never
+  padded, so no masking is needed. Its gradient is a hand-written flash-attention backward (`_chunked_bwd`):
+  the forward keeps only the output and each row's log-sum-exp, the backward recomputes one block of
+  probabilities at a time. That is 1.5-2x faster than differentiating through `jax.checkpoint`ed blocks here.
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
+import jax.numpy as jnp
 
 from vitjax import matmul
 
 
+def _heads_first(x):
+    return x.transpose(0, 2, 1, 3)  # (B, N, H, Dh) <-> (B, H, N, Dh)
+
+
 def dense_attention(q, k, v, *, return_probs: bool, precision=None, dtype=None):
-    """softmax(q k^T / sqrt(head_dim)) v, exactly as DINO's `Attention.forward` orders it.
+    """softmax(q k^T / sqrt(head_dim)) v, as DINO's `Attention.forward` computes it.
 
     q: (B, Nq, H, Dh), k, v: (B, N, H, Dh). Returns (out (B, Nq, H, Dh), probs (B, H, Nq, N) or None).
     """
-    scale = q.shape[-1] ** -0.5  # 1/8 for head_dim 64: a power of two, so where it is applied is exact
-    logits = matmul.einsum("bqhd,bkhd->bhqk", q, k, precision=precision, dtype=dtype) * scale  # (B, H, Nq, N)
+    qh, kh, vh = _heads_first(q) * q.shape[-1] ** -0.5, _heads_first(k), _heads_first(v)
+    logits = matmul.einsum("bhqd,bhkd->bhqk", qh, kh, precision=precision, dtype=dtype)  # (B, H, Nq, N)
     probs = jax.nn.softmax(logits, axis=-1)
-    out = matmul.einsum("bhqk,bkhd->bqhd", probs, v, precision=precision, dtype=dtype)
-    return out, (probs if return_probs else None)
+    out = matmul.einsum("bhqk,bhkd->bhqd", probs, vh, precision=precision, dtype=dtype)
+    return _heads_first(out), (probs if return_probs else None)
+
+
+def balanced_blocks(n: int, chunk: int) -> tuple[int, int]:
+    """(number of blocks, rows per block) for n queries in blocks of at most `chunk` rows."""
+    n_blocks = -(-n // chunk)
+    return n_blocks, -(-n // n_blocks)
+
+
+def _to_blocks(x, n_blocks, size):
+    """(B, H, N, Dh) -> (n_blocks, B, H, size, Dh), zero-padded at the end."""
+    b, h, n, d = x.shape
+    x = jnp.pad(x, ((0, 0), (0, 0), (0, n_blocks * size - n), (0, 0)))
+    return x.reshape(b, h, n_blocks, size, d).transpose(2, 0, 1, 3, 4)
+
+
+def _from_blocks(x, n):
+    """(n_blocks, B, H, size, Dh) -> (B, H, n, Dh), padding dropped."""
+    nb, b, h, size, d = x.shape
+    return x.transpose(1, 2, 0, 3, 4).reshape(b, h, nb * size, d)[:, :, :n]
+
+
+def _block_forward(qi, kh, vh, precision, dtype):
+    """One query block, already scaled: (B, H, C, Dh) -> (out (B, H, C, Dh), log-sum-exp (B, H, C))."""
+    logits = matmul.einsum("bhqd,bhkd->bhqk", qi, kh, precision=precision, dtype=dtype)  # (B, H, C, N)
+    m = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+    e = jnp.exp(logits - m)
+    s = jnp.sum(e, axis=-1, keepdims=True)
+    out = matmul.einsum("bhqk,bhkd->bhqd", e / s, vh, precision=precision, dtype=dtype)
+    return out, (m + jnp.log(s))[..., 0]
+
+
+def _chunked_heads(qh, kh, vh, chunk, precision, dtype):
+    """Head-major, q already scaled: (B, H, N, Dh) x3 -> (out (B, H, N, Dh), lse (B, H, N))."""
+    n = qh.shape[2]
+    n_blocks, size = balanced_blocks(n, chunk)
+    if n_blocks == 1:
+        return _block_forward(qh, kh, vh, precision, dtype)
+    out, lse = jax.lax.map(lambda qi: _block_forward(qi, kh, vh, precision, dtype), _to_blocks(qh, n_blocks, size))
+    return _from_blocks(out, n), _from_blocks(lse[..., None], n)[..., 0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _chunked(qh, kh, vh, chunk, precision, dtype):
+    return _chunked_heads(qh, kh, vh, chunk, precision, dtype)[0]
+
+
+def _chunked_fwd(qh, kh, vh, chunk, precision, dtype):
+    out, lse = _chunked_heads(qh, kh, vh, chunk, precision, dtype)
+    return out, (qh, kh, vh, out, lse)
+
+
+def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
+    """Flash-attention backward, one query block at a time. With P = softmax(S), S = q k^T:
+    dP = dO v^T, dS = P * (dP - rowsum(dO * O)), dq = dS k, dk = sum over blocks of dS^T q, dv = sum of P^T dO.
+    Padded query rows have q = 0 and dO = 0, so they add nothing to dk and dv."""
+    qh, kh, vh, out, lse = residuals
+    n = qh.shape[2]
+    n_blocks, size = balanced_blocks(n, chunk)
+    delta = jnp.sum(d_out * out, axis=-1)  # (B, H, N)
+    mm = functools.partial(matmul.einsum, precision=precision, dtype=dtype)
+
+    def block(carry, xs):
+        dk, dv = carry
+        qi, doi, lsei, deltai = xs  # (B, H, C, Dh), (B, H, C, Dh), (B, H, C), (B, H, C)
+        # Scores are formed key-major, (B, H, N, C): then dk and dv are plain matmuls and only dq contracts
+        # over the leading axis (16% faster than query-major here). The barriers keep XLA from recomputing
+        # the exponentials inside each of the matmuls that read them.
+        pt = jax.lax.optimization_barrier(jnp.exp(mm("bhkd,bhqd->bhkq", kh, qi) - lsei[:, :, None, :]))
+        dpt = mm("bhkd,bhqd->bhkq", vh, doi)
+        dst = jax.lax.optimization_barrier(pt * (dpt - deltai[:, :, None, :]))  # dS^T
+        dqi = mm("bhkq,bhkd->bhqd", dst, kh)
+        return (dk + mm("bhkq,bhqd->bhkd", dst, qi), dv + mm("bhkq,bhqd->bhkd", pt, doi)), dqi
+
+    zeros = jnp.zeros_like(kh)
+    if n_blocks == 1:
+        (dk, dv), dq = block((zeros, zeros), (qh, d_out, lse, delta))
+        return dq, dk, dv
+    xs = (_to_blocks(qh, n_blocks, size), _to_blocks(d_out, n_blocks, size),
+          _to_blocks(lse[..., None], n_blocks, size)[..., 0], _to_blocks(delta[..., None], n_blocks, size)[..., 0])
+    (dk, dv), dq = jax.lax.scan(block, (zeros, zeros), xs)
+    return _from_blocks(dq, n), dk, dv
+
+
+_chunked.defvjp(_chunked_fwd, _chunked_bwd)
 
 
 def chunked_attention(q, k, v, *, chunk: int, precision=None, dtype=None):
-    """Query-chunked attention, equal to `dense_attention` row by row. q, k, v: (B, N, H, Dh).
-
-    Works head-major ((B, H, N, Dh), transposed once outside the loop) so each block is two plain batched
-    matmuls: 1.5x faster than transposing inside every block (14,401 tokens: 6.7 s vs 9.8 s per layer here)."""
-    b, n, h, d = q.shape
-    scale = d**-0.5
-    qh, kh, vh = (x.transpose(0, 2, 1, 3) for x in (q, k, v))  # (B, H, N, Dh)
-    n_chunks = -(-n // chunk)
-    qp = jax.numpy.pad(qh, ((0, 0), (0, 0), (0, n_chunks * chunk - n), (0, 0)))
-    qc = qp.reshape(b, h, n_chunks, chunk, d).transpose(2, 0, 1, 3, 4)  # (n_chunks, B, H, chunk, Dh)
-
-    @jax.checkpoint  # backward recomputes each block's scores instead of storing all of them
-    def block(qi):
-        logits = matmul.einsum("bhqd,bhkd->bhqk", qi, kh, precision=precision, dtype=dtype) * scale
-        return matmul.einsum("bhqk,bhkd->bhqd", jax.nn.softmax(logits, axis=-1), vh, precision=precision,
-                             dtype=dtype)
-
-    out = jax.lax.map(block, qc)  # (n_chunks, B, H, chunk, Dh)
-    return out.transpose(1, 0, 3, 2, 4).reshape(b, n_chunks * chunk, h, d)[:, :n]
+    """Query-chunked attention, equal to `dense_attention` row by row. q, k, v: (B, N, H, Dh)."""
+    qh = _heads_first(q) * q.shape[-1] ** -0.5
+    return _heads_first(_chunked(qh, _heads_first(k), _heads_first(v), chunk, precision, dtype))
 
 
 def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | None = None, precision=None,
                          dtype=None):
-    """The attention every block uses: chunked when `chunk` is set, the sequence is longer than it, and no
-    probabilities are asked for; dense otherwise. See `dense_attention` for shapes."""
-    if chunk and q.shape[1] > chunk and not return_probs:
+    """The attention every block uses: chunked (memory-efficient, with the fast gradient) unless probabilities
+    are asked for or `chunk` is None; a sequence of at most `chunk` tokens is a single block. See
+    `dense_attention` for shapes."""
+    if chunk and not return_probs:
         return chunked_attention(q, k, v, chunk=chunk, precision=precision, dtype=dtype), None
     return dense_attention(q, k, v, return_probs=return_probs, precision=precision, dtype=dtype)

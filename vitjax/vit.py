@@ -44,8 +44,10 @@ class ViTConfig:
     # Matmul precision: None = the backend's default (full f32 on CPU; TF32/bf16 passes on GPU/TPU).
     # "highest" gives PyTorch-f32 parity on accelerators at some speed cost.
     precision: str | None = None
-    # Query-block size of the memory-efficient attention, used when a sequence is longer than it (None: always
-    # dense). The last block's attention probabilities, when requested, always come from the dense path.
+    # Most query rows per block of the memory-efficient attention (vitjax/attention.py; None: dense attention
+    # with autodiff). A sequence of up to this many tokens is one block; longer ones are split into equal
+    # blocks. 256 is the best or within 15% of it here at 901 and 3,601 tokens, forward and backward. The
+    # last block's attention probabilities, when requested, always come from the dense path.
     attention_chunk: int | None = 256
     # Matmul inputs in bfloat16 with float32 accumulation and outputs (vitjax/matmul.py); None = float32.
     compute_dtype: str | None = None
