@@ -158,3 +158,15 @@ def test_cls_attention_row_equals_the_full_matrix_row():
     assert row.shape == (2, 6, 49)
     np.testing.assert_allclose(np.asarray(row), np.asarray(full[:, :, 0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(tokens_cls), np.asarray(tokens_full), atol=1e-5)
+
+
+def test_precomputed_pos_embed_gives_the_same_tokens():
+    config = vit.ViTConfig(depth=1)
+    params = vit.init(jax.random.key(7), config)
+    images = jax.random.normal(jax.random.key(8), (1, 48, 64, 3))
+    pos = vit.pos_embed_for(params, (6, 8), config)
+    assert pos.shape == (1, 49, 384)
+    np.testing.assert_array_equal(np.asarray(vit.apply(params, images, config, pos_embed=pos)),
+                                  np.asarray(vit.apply(params, images, config)))
+    with pytest.raises(ValueError, match=r"pos_embed has shape \(1, 49, 384\), a 8x8 grid needs \(1, 65, 384\)"):
+        vit.apply(params, jnp.zeros((1, 64, 64, 3)), config, pos_embed=pos)

@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from vitjax import controller, image_resize, preprocess, segmenter
+from vitjax import controller, image_resize, preprocess, segmenter, vit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +36,8 @@ class NavConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Pilot:
-    """Model params plus the static configuration: what `step` takes as its `params`."""
+    """What `step` takes as its `params`: arrays {"model": the model's params, "pos_embed": the backbone's
+    position embedding resized to the pilot's resolution once, (1, 1 + (R/8)^2, 384)} plus the static config."""
 
     params: dict
     config: NavConfig
@@ -50,7 +51,10 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     model_cfg = model.config
     if compute_dtype is not None:
         model_cfg = dataclasses.replace(model_cfg, vit=dataclasses.replace(model_cfg.vit, compute_dtype=compute_dtype))
-    return Pilot(model.params, NavConfig(model_cfg, cfg, int(resolution or model.resolution)))
+    config = NavConfig(model_cfg, cfg, int(resolution or model.resolution))
+    g = config.resolution // model_cfg.vit.patch_size
+    pos = jax.jit(vit.pos_embed_for, static_argnums=(1, 2))(model.params["backbone"], (g, g), model_cfg.vit)
+    return Pilot({"model": model.params, "pos_embed": pos}, config)
 
 
 def initial_state():
@@ -59,14 +63,14 @@ def initial_state():
 
 
 def segment_and_steer(params, frame, phi, config: NavConfig):
-    """frame (H, W, 3) uint8 RGB at camera resolution, phi () float32 -> (phi_next, out).
+    """frame (H, W, 3) uint8 RGB at camera resolution, phi () float32 -> (phi_next, out); params as in `Pilot`.
 
     out: class_map (R/8, R/8) int32, left/right weighted masks, left_energy, right_energy, steer, v, omega,
     hand_pixels (see controller.steer)."""
     r = config.resolution
     resized = image_resize.resize_linear(frame, (r, r))  # (R, R, 3) uint8, as cv2 INTER_LINEAR
     images = preprocess.normalize_uint8(resized)[None]  # (1, R, R, 3)
-    class_map = segmenter.predict(params, images, config.model)[0]  # (R/8, R/8)
+    class_map = segmenter.predict(params["model"], images, config.model, pos_embed=params["pos_embed"])[0]  # (R/8, R/8)
     phi_next, out = controller.steer(class_map, phi, config.controller)
     out["class_map"] = class_map
     return phi_next, out

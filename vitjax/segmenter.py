@@ -43,17 +43,17 @@ class SegmenterConfig:
     head: heads.HeadConfig
 
 
-def log_probs(params, images, config: SegmenterConfig):
-    """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities."""
+def log_probs(params, images, config: SegmenterConfig, *, pos_embed=None):
+    """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities. `pos_embed`: see vit.apply."""
     if images.dtype == jnp.uint8:
         images = preprocess.normalize_uint8(images)
-    feats = vit.patch_features(params["backbone"], images, config.vit)  # (B, H/8, W/8, 384)
+    feats = vit.patch_features(params["backbone"], images, config.vit, pos_embed=pos_embed)  # (B, H/8, W/8, 384)
     return heads.apply(params["head"], feats, config.head)
 
 
-def predict(params, images, config: SegmenterConfig):
+def predict(params, images, config: SegmenterConfig, *, pos_embed=None):
     """(B, H, W, 3) -> (B, H/8, W/8) int32 class ids."""
-    return jnp.argmax(log_probs(params, images, config), axis=-1).astype(jnp.int32)
+    return jnp.argmax(log_probs(params, images, config, pos_embed=pos_embed), axis=-1).astype(jnp.int32)
 
 
 @dataclasses.dataclass

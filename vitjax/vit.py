@@ -204,14 +204,21 @@ def check_image_shape(shape, config: ViTConfig):
         raise ValueError(f"image height and width must be positive multiples of {s}, got {h}x{w}")
 
 
-def apply(params, images, config: ViTConfig, *, return_attention: bool | str = False):
+def pos_embed_for(params, grid: tuple[int, int], config: ViTConfig):
+    """The position embedding interpolated to a (gh, gw) patch grid, (1, 1 + gh*gw, 384): what `apply` computes
+    on every call unless it is given this (a robot loop at a fixed resolution computes it once)."""
+    return pos_embed_lib.resize_pos_embed(params["pos_embed"], grid, config.pos_grid)
+
+
+def apply(params, images, config: ViTConfig, *, return_attention: bool | str = False, pos_embed=None):
     """Tokens after the final norm, (B, 1 + H/8 * W/8, 384); CLS first, then patches in row-major order.
 
     `images`: float32 (B, H, W, 3), already normalised with the ImageNet mean/std; H, W multiples of 8.
     With `return_attention=True` returns `(tokens, attn)`, attn the last block's softmax attention
     (B, heads, 1 + N, 1 + N); attention probabilities are not kept for any other block. With
     `return_attention="cls"` attn is only the CLS token's row (B, heads, 1 + N), all that attention maps need,
-    and every block keeps the memory-efficient path (960x960 fits in < 2 GB).
+    and every block keeps the memory-efficient path (960x960 fits in < 2 GB). `pos_embed`: the embedding
+    already resized to this grid (`pos_embed_for`), instead of interpolating params["pos_embed"] again.
     """
     check_image_shape(images.shape, config)
     b, h, w, _ = images.shape
@@ -219,7 +226,12 @@ def apply(params, images, config: ViTConfig, *, return_attention: bool | str = F
     x = _patch_embed(params["patch_embed"]["proj"], images, config).reshape(b, gh * gw, config.dim)
     cls = jnp.broadcast_to(params["cls_token"], (b, 1, config.dim))
     x = jnp.concatenate([cls, x], axis=1)  # (B, 1 + N, 384)
-    x = x + pos_embed_lib.resize_pos_embed(params["pos_embed"], (gh, gw), config.pos_grid)
+    if pos_embed is None:
+        pos_embed = pos_embed_for(params, (gh, gw), config)
+    if pos_embed.shape != (1, 1 + gh * gw, config.dim):
+        raise ValueError(f"pos_embed has shape {tuple(pos_embed.shape)}, a {gh}x{gw} grid needs "
+                         f"{(1, 1 + gh * gw, config.dim)}")
+    x = x + pos_embed
     attn = None
     for i in range(config.depth):
         last = i == config.depth - 1
@@ -230,9 +242,9 @@ def apply(params, images, config: ViTConfig, *, return_attention: bool | str = F
     return (x, attn) if return_attention else x
 
 
-def patch_features(params, images, config: ViTConfig):
+def patch_features(params, images, config: ViTConfig, *, pos_embed=None):
     """Patch tokens on their grid, CLS dropped: (B, H/8, W/8, 384)."""
-    tokens = apply(params, images, config)
+    tokens = apply(params, images, config, pos_embed=pos_embed)
     b, h, w, _ = images.shape
     return tokens[:, 1:].reshape(b, h // config.patch_size, w // config.patch_size, config.dim)
 
