@@ -3,14 +3,16 @@
     python -m nav.bench --json runs/bench.json                   # ViT 1 and 3 blocks at 240, 480, 960
     python -m nav.bench --depths 1 --resolutions 240 --reps 1 --json runs/bench_tiny.json   # CI's tiny mode
 
-Each row runs in fresh processes (one for vitjax, one for PyTorch; same thread count, same weights: random
-DINO-initialised ViT + MLP head), so peak RSS is the row's own. Timed: the whole per-frame pipeline from a raw
-480x640 uint8 camera frame to (v, omega):
+Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
+count, same weights: random DINO-initialised ViT + MLP head), so peak RSS is the pipeline's own. Timed: the whole
+per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
 - PyTorch: cv2.resize + numpy normalise + the reference ViT forward (tests/torch_dino_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
-Median and spread of `--reps` timed repetitions after one warm-up; compile time separately; achieved GFLOP/s
-(analytic FLOPs of the model) next to this machine's f32 matmul GFLOP/s measured in the same run.
+Timing is paired: each of `--reps` rounds runs one frame in every worker back to back (the others wait idle),
+then a 2048^2 f32 matmul in each, so a shared or throttled machine slows both sides of a pair alike. Reported:
+median and spread of the frame times, the median of the per-round vitjax/PyTorch ratios, compile time, achieved
+GFLOP/s (analytic FLOPs) and its median share of the same round's matmul GFLOP/s.
 PyTorch at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960.
 """
 
@@ -44,7 +46,7 @@ def model_flops(depth: int, r: int) -> float:
 def _stats(times):
     t = np.asarray(times)
     return {"median_s": float(np.median(t)), "min_s": float(t.min()), "max_s": float(t.max()),
-            "images_per_s": float(1.0 / np.median(t))}
+            "images_per_s": float(1.0 / np.median(t)), "times_s": [float(x) for x in t]}
 
 
 def _peak_rss_mb() -> float:
@@ -60,7 +62,8 @@ def _frame():
     return cv2.resize(rgb, (640, 480), interpolation=cv2.INTER_LINEAR)
 
 
-def row_vitjax(depth: int, r: int, reps: int, compute_dtype: str | None = None) -> dict:
+def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
+    """(run one frame, run one 2048^2 f32 matmul, info): `vitjax.nav.step` on the bundled frame."""
     import jax
 
     from vitjax import heads, nav, segmenter, vit
@@ -71,28 +74,21 @@ def row_vitjax(depth: int, r: int, reps: int, compute_dtype: str | None = None) 
     model = segmenter.Segmenter(params, cfg, tuple(range(7)), r, {})
     pilot = nav.pilot(model, task="lane", resolution=r, compute_dtype=compute_dtype)
     frame, phi = jax.device_put(_frame()), nav.initial_state()
-    t0 = time.perf_counter()
-    jax.block_until_ready(nav.step(pilot, frame, phi))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(nav.step(pilot, frame, phi))
-        times.append(time.perf_counter() - t0)
     a = jax.random.normal(key, (2048, 2048))
     mm = jax.jit(lambda a: a @ a)
     mm(a).block_until_ready()
-    t0 = time.perf_counter()
-    for _ in range(5):
-        mm(a).block_until_ready()
-    matmul_gflops = 5 * 2 * 2048**3 / (time.perf_counter() - t0) / 1e9
-    out = _stats(times) | {"compile_s": compile_s, "peak_rss_mb": _peak_rss_mb(), "matmul_gflops": matmul_gflops,
-                           "device": str(jax.devices()[0]), "params": vit.param_count(params)}
-    out["gflops"] = model_flops(depth, r) / out["median_s"] / 1e9
-    return out
+
+    def memory():
+        stats = jax.devices()[0].memory_stats() or {}
+        return {"device_peak_mb": stats["peak_bytes_in_use"] / 2**20} if "peak_bytes_in_use" in stats else {}
+
+    info = {"device": str(jax.devices()[0]), "params": vit.param_count(params)}
+    return (lambda: jax.block_until_ready(nav.step(pilot, frame, phi)), lambda: mm(a).block_until_ready(), info,
+            memory)
 
 
-def row_torch(depth: int, r: int, reps: int) -> dict:
+def pipeline_torch(depth: int, r: int):
+    """The authors' per-frame pipeline: cv2 resize, numpy normalise, torch ViT + head, numpy controller."""
     import cv2
     import torch
 
@@ -110,7 +106,7 @@ def row_torch(depth: int, r: int, reps: int) -> dict:
     roi = np.zeros((g, g), bool)
     roi[int(round(5 / 8 * g)):] = True
 
-    def pipeline():
+    def run():
         x = cv2.resize(frame, (r, r), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
         x = torch.from_numpy(((x - mean) / std).transpose(2, 0, 1)[None].copy())
         with torch.no_grad():
@@ -121,26 +117,103 @@ def row_torch(depth: int, r: int, reps: int) -> dict:
         steer = (right - left) * (480 / g) ** 2 * 0.01
         return np.sign(steer) * min(abs(steer), 300) / 300 * 6.0
 
+    a = torch.randn(2048, 2048)
+    return run, lambda: a @ a, {"threads": torch.get_num_threads()}, dict
+
+
+def serve(framework: str, depth: int, r: int) -> int:
+    """Worker process: set up and warm up, then answer one stdin command per line with one JSON line:
+    `frame` -> seconds of one pipeline call, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
     t0 = time.perf_counter()
-    pipeline()
-    warm_s = time.perf_counter() - t0
-    times = []
-    for _ in range(reps):
+    if framework == "torch":
+        run, matmul, info, memory = pipeline_torch(depth, r)
+    else:
+        run, matmul, info, memory = pipeline_vitjax(depth, r, "bfloat16" if framework == "vitjax-bf16" else None)
+    t1 = time.perf_counter()
+    run()  # compiles (vitjax) / warms up (torch)
+    first = "warmup_s" if framework == "torch" else "compile_s"
+    print(json.dumps(info | {"setup_s": t1 - t0, first: time.perf_counter() - t1}), flush=True)
+    for line in sys.stdin:
+        cmd = line.strip()
         t0 = time.perf_counter()
-        pipeline()
-        times.append(time.perf_counter() - t0)
-    out = _stats(times) | {"warmup_s": warm_s, "peak_rss_mb": _peak_rss_mb(), "threads": torch.get_num_threads()}
-    out["gflops"] = model_flops(depth, r) / out["median_s"] / 1e9
+        if cmd == "frame":
+            run()
+            print(json.dumps({"s": time.perf_counter() - t0}), flush=True)
+        elif cmd == "matmul":
+            matmul()
+            print(json.dumps({"gflops": 2 * 2048**3 / (time.perf_counter() - t0) / 1e9}), flush=True)
+        elif cmd == "end":
+            print(json.dumps({"peak_rss_mb": _peak_rss_mb()} | memory()), flush=True)
+            return 0
+    return 1
+
+
+class Worker:
+    """One framework's pipeline in its own process (its own peak RSS), driven one repetition at a time."""
+
+    def __init__(self, framework: str, depth: int, r: int):
+        cmd = [sys.executable, "-m", "nav.bench", "--worker", framework, str(depth), str(r)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, cwd=ROOT)
+        self.info = self._read()
+
+    def _read(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait()
+            tail = (self.proc.stderr.read().strip().splitlines() or ["no output"])[-1]
+            raise RuntimeError(f"exit {self.proc.returncode}: {tail[:200]}")
+        return json.loads(line)
+
+    def ask(self, cmd: str) -> dict:
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+
+
+def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
+    """Paired timing: every repetition times each framework back to back (workers wait idle in between), so
+    the ratio of each pair sees the same machine conditions; the 2048^2 matmul is timed in each round too."""
+    out, workers = {}, {}
+    try:
+        for fw in frameworks:
+            try:
+                workers[fw] = Worker(fw, depth, r)
+            except RuntimeError as e:
+                out[fw] = {"error": str(e)}
+        times = {fw: [] for fw in workers}
+        gflops = {fw: [] for fw in workers}
+        for _ in range(reps):
+            for fw, w in list(workers.items()):
+                try:
+                    times[fw].append(w.ask("frame")["s"])
+                    gflops[fw].append(w.ask("matmul")["gflops"])
+                except RuntimeError as e:
+                    out[fw] = {"error": str(e)}
+                    w.close()
+                    del workers[fw]
+        flops = model_flops(depth, r)
+        for fw, w in workers.items():
+            res = w.info | _stats(times[fw]) | w.ask("end")
+            per_round = [flops / t / 1e9 for t in times[fw]]
+            res["gflops"] = float(np.median(per_round))
+            res["matmul_gflops"] = float(np.median(gflops[fw]))
+            res["share_of_matmul"] = float(np.median([a / b for a, b in zip(per_round, gflops[fw])]))
+            out[fw] = res
+        for fw in ("vitjax", "vitjax-bf16"):
+            if fw in workers and "torch" in workers:
+                pairs = [t / j for j, t in zip(times[fw], times["torch"])]
+                out[fw]["paired_ratios"] = pairs
+                out[fw]["ratio"] = float(np.median(pairs))
+    finally:
+        for w in workers.values():
+            w.close()
     return out
-
-
-def _run_row(framework, depth, r, reps):
-    cmd = [sys.executable, "-m", "nav.bench", "--row", framework, str(depth), str(r), "--reps", str(reps)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    if proc.returncode != 0:
-        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        return {"error": f"exit {proc.returncode}: {tail[:200]}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> int:
@@ -152,43 +225,37 @@ def main(argv=None) -> int:
     parser.add_argument("--torch-960", action="store_true", help="also run PyTorch at 960 (~21 GB)")
     parser.add_argument("--bf16", action="store_true", help="also time vitjax with bf16 matmuls (f32 accumulation)")
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--row", nargs=3, metavar=("FRAMEWORK", "DEPTH", "R"), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", nargs=3, metavar=("FRAMEWORK", "DEPTH", "R"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.row:
-        fw, depth, r = args.row[0], int(args.row[1]), int(args.row[2])
-        if fw == "torch":
-            print(json.dumps(row_torch(depth, r, args.reps)))
-        else:
-            print(json.dumps(row_vitjax(depth, r, args.reps, "bfloat16" if fw == "vitjax-bf16" else None)))
-        return 0
+    if args.worker:
+        return serve(args.worker[0], int(args.worker[1]), int(args.worker[2]))
     bad = [r for r in args.resolutions if r <= 0 or r % 8] + [d for d in args.depths if not 1 <= d <= 12]
     if bad or args.reps < 1:
         print(f"bench: error: resolutions must be multiples of 8, depths 1..12, reps >= 1 (got {bad or args.reps})",
               file=sys.stderr)
         return 2
     rows = []
-    print(f"{'model':9s} {'R':>4s} {'patches':>7s} {'params':>10s} {'vitjax im/s':>12s} {'torch im/s':>11s} "
-          f"{'ratio':>6s} {'jax RSS MB':>10s} {'torch RSS MB':>12s} {'GFLOP/s':>8s} {'matmul':>7s} {'bf16 im/s':>9s}")
+    print(f"{'model':12s} {'R':>4s} {'patches':>7s} {'params':>10s} {'vitjax im/s':>11s} {'torch im/s':>10s} "
+          f"{'ratio':>5s} {'bf16 im/s':>9s} {'ratio':>5s} {'jax MB':>6s} {'torch MB':>8s} {'GFLOP/s':>7s} "
+          f"{'matmul':>6s} {'share':>5s}")
+    fmt = lambda d, k, f: format(d[k], f) if k in d else "-"
     for depth in args.depths:
         for r in args.resolutions:
-            row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
-                   "output": r // 8, "patches": (r // 8) ** 2, "vitjax": _run_row("vitjax", depth, r, args.reps)}
-            if args.bf16:
-                row["vitjax-bf16"] = _run_row("vitjax-bf16", depth, r, args.reps)
+            frameworks = ["vitjax"] + (["vitjax-bf16"] if args.bf16 else [])
             if not args.no_torch and (r < 960 or args.torch_960):
-                row["torch"] = _run_row("torch", depth, r, args.reps)
-            j, t = row["vitjax"], row.get("torch", {})
-            if "images_per_s" in j and "images_per_s" in t:
-                row["ratio"] = j["images_per_s"] / t["images_per_s"]
+                frameworks.append("torch")
+            row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
+                   "output": r // 8, "patches": (r // 8) ** 2} | measure_row(depth, r, args.reps, frameworks)
+            j, b, t = row["vitjax"], row.get("vitjax-bf16", {}), row.get("torch", {})
+            if "ratio" in j:
+                row["ratio"] = j["ratio"]
             rows.append(row)
-            fmt = lambda d, k, f: format(d[k], f) if k in d else "-"
-            print(f"{row['model']:9s} {r:4d} {row['patches']:7d} {fmt(j, 'params', ',d'):>10s} "
-                  f"{fmt(j, 'images_per_s', '.2f'):>12s} {fmt(t, 'images_per_s', '.2f'):>11s} "
-                  f"{fmt(row, 'ratio', '.2f'):>6s} {fmt(j, 'peak_rss_mb', '.0f'):>10s} "
-                  f"{fmt(t, 'peak_rss_mb', '.0f'):>12s} {fmt(j, 'gflops', '.1f'):>8s} {fmt(j, 'matmul_gflops', '.1f'):>7s} "
-                  f"{fmt(row.get('vitjax-bf16', {}), 'images_per_s', '.2f'):>9s}",
-                  flush=True)
-            for fw in ("vitjax", "vitjax-bf16", "torch"):
+            print(f"{row['model']:12s} {r:4d} {row['patches']:7d} {fmt(j, 'params', ',d'):>10s} "
+                  f"{fmt(j, 'images_per_s', '.2f'):>11s} {fmt(t, 'images_per_s', '.2f'):>10s} "
+                  f"{fmt(j, 'ratio', '.2f'):>5s} {fmt(b, 'images_per_s', '.2f'):>9s} {fmt(b, 'ratio', '.2f'):>5s} "
+                  f"{fmt(j, 'peak_rss_mb', '.0f'):>6s} {fmt(t, 'peak_rss_mb', '.0f'):>8s} {fmt(j, 'gflops', '.1f'):>7s} "
+                  f"{fmt(j, 'matmul_gflops', '.1f'):>6s} {fmt(j, 'share_of_matmul', '.0%'):>5s}", flush=True)
+            for fw in frameworks:
                 if "error" in row.get(fw, {}):
                     print(f"  {fw}: {row[fw]['error']}", flush=True)
     report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),

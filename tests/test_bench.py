@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from nav import bench
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -12,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_tiny_benchmark_writes_json(tmp_path):
     out = tmp_path / "bench.json"
-    cmd = [sys.executable, "-m", "nav.bench", "--depths", "1", "--resolutions", "64", "--reps", "1", "--json", str(out)]
+    cmd = [sys.executable, "-m", "nav.bench", "--depths", "1", "--resolutions", "64", "--reps", "2", "--json", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
@@ -21,7 +23,12 @@ def test_tiny_benchmark_writes_json(tmp_path):
     assert row["vitjax"]["params"] == 2_151_168 + 384 * 200 + 200 + 200 * 100 + 100 + 100 * 7 + 7
     for fw in ("vitjax", "torch"):
         assert row[fw]["images_per_s"] > 0 and row[fw]["peak_rss_mb"] > 0
-    assert row["ratio"] == row["vitjax"]["images_per_s"] / row["torch"]["images_per_s"]
+    j, t = row["vitjax"], row["torch"]
+    assert len(j["times_s"]) == len(t["times_s"]) == 2
+    assert j["paired_ratios"] == [b / a for a, b in zip(j["times_s"], t["times_s"])]  # torch time / vitjax time
+    assert row["ratio"] == j["ratio"] == float(np.median(j["paired_ratios"]))
+    assert j["images_per_s"] == 1.0 / float(np.median(j["times_s"]))
+    assert 0 < j["share_of_matmul"] < 1.5 and j["matmul_gflops"] > 0 and j["compile_s"] > 0 and t["warmup_s"] > 0
     assert "ViT 1 block" in proc.stdout
 
 
