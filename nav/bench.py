@@ -1,7 +1,7 @@
 """The paper's Table I on this machine: vitjax next to the PyTorch pipeline the authors ran.
 
     python -m nav.bench --json runs/bench.json                   # ViT 1 and 3 blocks at 240, 480, 960
-    python -m nav.bench --depths 1 --resolutions 240 --reps 1 --json runs/bench_tiny.json   # CI's tiny mode
+    python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
 count, same weights: random DINO-initialised ViT + MLP head), so peak RSS is the pipeline's own. Timed: the whole
@@ -9,10 +9,11 @@ per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
 - PyTorch: cv2.resize + numpy normalise + the reference ViT forward (tests/torch_dino_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
-Timing is paired: each of `--reps` rounds runs one frame in every worker back to back (the others wait idle),
-then a 2048^2 f32 matmul in each, so a shared or throttled machine slows both sides of a pair alike. Reported:
-median and spread of the frame times, the median of the per-round vitjax/PyTorch ratios, compile time, achieved
-GFLOP/s (analytic FLOPs) and its median share of the same round's matmul GFLOP/s.
+Timing is paired: each of `--reps` rounds runs a burst of frames (~0.3 s; its mean is the round's time) in
+every worker back to back (the others wait idle), then a 2048^2 f32 matmul in each, so a shared or throttled
+machine slows both sides of a pair alike. Reported: median and spread of the round times, the median of the
+per-round vitjax/PyTorch ratios, compile time, achieved GFLOP/s (analytic FLOPs) and its median share of the
+same round's matmul GFLOP/s.
 PyTorch at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960.
 """
 
@@ -123,7 +124,7 @@ def pipeline_torch(depth: int, r: int):
 
 def serve(framework: str, depth: int, r: int) -> int:
     """Worker process: set up and warm up, then answer one stdin command per line with one JSON line:
-    `frame` -> seconds of one pipeline call, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
+    `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
     t0 = time.perf_counter()
     if framework == "torch":
         run, matmul, info, memory = pipeline_torch(depth, r)
@@ -131,14 +132,20 @@ def serve(framework: str, depth: int, r: int) -> int:
         run, matmul, info, memory = pipeline_vitjax(depth, r, "bfloat16" if framework == "vitjax-bf16" else None)
     t1 = time.perf_counter()
     run()  # compiles (vitjax) / warms up (torch)
+    t2 = time.perf_counter()
+    run()
+    # A round runs a burst of frames (about 0.3 s) so that one frame's cold start after the other workers' turn
+    # (caches, sleeping threads) does not dominate small inputs; the reported time is the burst's mean.
+    burst = int(min(20, max(1, round(0.3 / (time.perf_counter() - t2)))))
     first = "warmup_s" if framework == "torch" else "compile_s"
-    print(json.dumps(info | {"setup_s": t1 - t0, first: time.perf_counter() - t1}), flush=True)
+    print(json.dumps(info | {"setup_s": t1 - t0, first: t2 - t1, "burst": burst}), flush=True)
     for line in sys.stdin:
         cmd = line.strip()
         t0 = time.perf_counter()
         if cmd == "frame":
-            run()
-            print(json.dumps({"s": time.perf_counter() - t0}), flush=True)
+            for _ in range(burst):
+                run()
+            print(json.dumps({"s": (time.perf_counter() - t0) / burst}), flush=True)
         elif cmd == "matmul":
             matmul()
             print(json.dumps({"gflops": 2 * 2048**3 / (time.perf_counter() - t0) / 1e9}), flush=True)

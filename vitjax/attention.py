@@ -31,15 +31,14 @@ def _heads_first(x):
 
 
 def dense_attention(q, k, v, *, return_probs: bool, precision=None, dtype=None):
-    """softmax(q k^T / sqrt(head_dim)) v, as DINO's `Attention.forward` computes it.
+    """softmax(q k^T / sqrt(head_dim)) v for all queries at once (normalised after the matmul, exactly as one
+    block of the chunked path, so asking for the probabilities does not change the output).
 
     q: (B, Nq, H, Dh), k, v: (B, N, H, Dh). Returns (out (B, Nq, H, Dh), probs (B, H, Nq, N) or None).
     """
     qh, kh, vh = _heads_first(q) * q.shape[-1] ** -0.5, _heads_first(k), _heads_first(v)
-    logits = matmul.einsum("bhqd,bhkd->bhqk", qh, kh, precision=precision, dtype=dtype)  # (B, H, Nq, N)
-    probs = jax.nn.softmax(logits, axis=-1)
-    out = matmul.einsum("bhqk,bhkd->bhqd", probs, vh, precision=precision, dtype=dtype)
-    return _heads_first(out), (probs if return_probs else None)
+    out, probs = _block_forward(qh, kh, vh, precision, dtype, return_probs=return_probs)
+    return _heads_first(out), probs
 
 
 def balanced_blocks(n: int, chunk: int) -> tuple[int, int]:
@@ -61,13 +60,18 @@ def _from_blocks(x, n):
     return x.transpose(1, 2, 0, 3, 4).reshape(b, h, nb * size, d)[:, :, :n]
 
 
-def _block_forward(qi, kh, vh, precision, dtype):
-    """One query block, already scaled: (B, H, C, Dh) -> (out (B, H, C, Dh), log-sum-exp (B, H, C))."""
+def _block_forward(qi, kh, vh, precision, dtype, return_probs=False):
+    """One query block, already scaled: (B, H, C, Dh) -> (out (B, H, C, Dh), log-sum-exp (B, H, C)), or with
+    `return_probs` (out, softmax probabilities (B, H, C, N))."""
     logits = matmul.einsum("bhqd,bhkd->bhqk", qi, kh, precision=precision, dtype=dtype)  # (B, H, C, N)
     m = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
     e = jnp.exp(logits - m)
     s = jnp.sum(e, axis=-1, keepdims=True)
-    out = matmul.einsum("bhqk,bhkd->bhqd", e / s, vh, precision=precision, dtype=dtype)
+    # Normalising after the matmul divides (C, Dh) values instead of (C, N): 18% faster per block at 3,601 tokens
+    # here; its rounding error is 1.1-1.3x that of softmax-then-matmul (mean vs float64, tests/test_attention.py).
+    out = matmul.einsum("bhqk,bhkd->bhqd", e, vh, precision=precision, dtype=dtype) / s
+    if return_probs:
+        return out, e / s
     return out, (m + jnp.log(s))[..., 0]
 
 
