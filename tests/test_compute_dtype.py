@@ -29,3 +29,17 @@ def test_bf16_tokens_close_to_f32(reference):
 def test_unknown_compute_dtype():
     with pytest.raises(ValueError, match="compute_dtype must be one of"):
         vit.ViTConfig(compute_dtype="float16")
+
+
+def test_kernels_cast_once_give_the_same_tokens():
+    """nav.pilot stores the kernels in bf16 for a bf16 pilot: only kernels change dtype, and the tokens equal
+    those of casting on every call (the cast is the same rounding, done once)."""
+    c = vit.ViTConfig(depth=1, compute_dtype="bfloat16")
+    p = vit.init(jax.random.key(3), c)
+    cast = vit.cast_kernels(p, "bfloat16")
+    dtypes = {k: v.dtype for k, v in vit.flatten(cast).items()}
+    assert {k for k, d in dtypes.items() if d == jnp.bfloat16} == {k for k in dtypes if k.endswith(".kernel")}
+    assert dtypes["blocks.0.attn.qkv.bias"] == dtypes["pos_embed"] == jnp.float32
+    x = jax.random.normal(jax.random.key(4), (1, 32, 40, 3))
+    f = jax.jit(vit.apply, static_argnums=2)
+    np.testing.assert_array_equal(np.asarray(f(cast, x, c)), np.asarray(f(p, x, c)))

@@ -54,7 +54,10 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     config = NavConfig(model_cfg, cfg, int(resolution or model.resolution))
     g = config.resolution // model_cfg.vit.patch_size
     pos = jax.jit(vit.pos_embed_for, static_argnums=(1, 2))(model.params["backbone"], (g, g), model_cfg.vit)
-    return Pilot({"model": model.params, "pos_embed": pos}, config)
+    params = model.params
+    if model_cfg.vit.compute_dtype is not None:  # the backbone's kernels cast once, not on every frame
+        params = {**params, "backbone": vit.cast_kernels(params["backbone"], model_cfg.vit.compute_dtype)}
+    return Pilot({"model": params, "pos_embed": pos}, config)
 
 
 def initial_state():

@@ -210,6 +210,13 @@ def pos_embed_for(params, grid: tuple[int, int], config: ViTConfig):
     return pos_embed_lib.resize_pos_embed(params["pos_embed"], grid, config.pos_grid)
 
 
+def cast_kernels(params, dtype):
+    """params with every matmul kernel stored in `dtype` (biases, norms, embeddings stay float32): with
+    compute_dtype="bfloat16" the per-call kernel casts then vanish (3% of a ViT-1 frame at 240 here)."""
+    return {k: cast_kernels(v, dtype) if isinstance(v, dict) else (v.astype(dtype) if k == "kernel" else v)
+            for k, v in params.items()}
+
+
 def apply(params, images, config: ViTConfig, *, return_attention: bool | str = False, pos_embed=None):
     """Tokens after the final norm, (B, 1 + H/8 * W/8, 384); CLS first, then patches in row-major order.
 
