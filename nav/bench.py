@@ -223,6 +223,20 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
     return out
 
 
+def machine() -> dict:
+    """What the numbers were measured on: CPU model, count and the matmul-relevant ISA extensions."""
+    info = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    models = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")]
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    info["cpu_model"] = models[0] if models else ""
+    info["isa"] = sorted(f for f in flags if f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
+    return info
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nav.bench", description=__doc__.split("\n")[0])
     parser.add_argument("--depths", type=int, nargs="+", default=[1, 3])
@@ -265,8 +279,7 @@ def main(argv=None) -> int:
             for fw in frameworks:
                 if "error" in row.get(fw, {}):
                     print(f"  {fw}: {row[fw]['error']}", flush=True)
-    report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                          "cpus": os.cpu_count()}, "reps": args.reps, "rows": rows}
+    report = {"machine": machine(), "reps": args.reps, "rows": rows}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")

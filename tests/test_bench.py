@@ -1,6 +1,7 @@
 """The benchmark's tiny mode (what CI runs): both pipelines, valid JSON with the Table I columns."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ def test_tiny_benchmark_writes_json(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
+    assert report["machine"]["cpus"] == os.cpu_count() and report["reps"] == 2
     (row,) = report["rows"]
     assert (row["resolution"], row["output"], row["patches"]) == (64, 8, 64)
     assert row["vitjax"]["params"] == 2_151_168 + 384 * 200 + 200 + 200 * 100 + 100 + 100 * 7 + 7
