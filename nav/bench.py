@@ -33,6 +33,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAD_WIDTHS = (384, 200, 100, 7)
+FRAMEWORKS = ("vitjax", "vitjax-bf16", "torch")
 
 
 def model_flops(depth: int, r: int) -> float:
@@ -125,6 +126,9 @@ def pipeline_torch(depth: int, r: int):
 def serve(framework: str, depth: int, r: int) -> int:
     """Worker process: set up and warm up, then answer one stdin command per line with one JSON line:
     `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
+    if framework not in FRAMEWORKS:
+        print(f"bench worker: unknown framework {framework!r}, expected one of {FRAMEWORKS}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     if framework == "torch":
         run, matmul, info, memory = pipeline_torch(depth, r)

@@ -44,3 +44,11 @@ def test_flop_count_matches_a_hand_count():
 def test_bad_arguments(capsys):
     assert bench.main(["--resolutions", "100"]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_a_failing_worker_is_reported_and_the_others_still_run():
+    out = bench.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
+    assert out["no-such-framework"] == {
+        "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
+                 "('vitjax', 'vitjax-bf16', 'torch')"}
+    assert len(out["vitjax"]["times_s"]) == 1 and "ratio" not in out["vitjax"]
