@@ -13,7 +13,8 @@ bit-for-bit those of DINO's `(q @ k^T) * scale`):
   and a nearly empty one); the last block is zero-padded queries whose rows are dropped. Keys are never
   padded, so no masking is needed. Its gradient is a hand-written flash-attention backward (`_chunked_bwd`):
   the forward keeps only the output and each row's log-sum-exp, the backward recomputes one block of
-  probabilities at a time. That is 1.5-2x faster than differentiating through `jax.checkpoint`ed blocks here.
+  probabilities at a time: about 3x faster than autodiff through `jax.checkpoint`ed blocks (3,601 tokens,
+  gradient of one layer: 0.55-0.7 s instead of 2.0 s here).
 """
 
 from __future__ import annotations
