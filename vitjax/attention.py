@@ -49,16 +49,16 @@ def balanced_blocks(n: int, chunk: int) -> tuple[int, int]:
 
 
 def _to_blocks(x, n_blocks, size):
-    """(B, H, N, Dh) -> (n_blocks, B, H, size, Dh), zero-padded at the end."""
-    b, h, n, d = x.shape
-    x = jnp.pad(x, ((0, 0), (0, 0), (0, n_blocks * size - n), (0, 0)))
-    return x.reshape(b, h, n_blocks, size, d).transpose(2, 0, 1, 3, 4)
+    """(B, H, N, ...) -> (n_blocks, B, H, size, ...) along the query axis, zero-padded at the end."""
+    b, h, n, *rest = x.shape
+    x = jnp.pad(x, [(0, 0), (0, 0), (0, n_blocks * size - n)] + [(0, 0)] * len(rest))
+    return jnp.moveaxis(x.reshape(b, h, n_blocks, size, *rest), 2, 0)
 
 
 def _from_blocks(x, n):
-    """(n_blocks, B, H, size, Dh) -> (B, H, n, Dh), padding dropped."""
-    nb, b, h, size, d = x.shape
-    return x.transpose(1, 2, 0, 3, 4).reshape(b, h, nb * size, d)[:, :, :n]
+    """(n_blocks, B, H, size, ...) -> (B, H, n, ...), padding dropped."""
+    nb, b, h, size, *rest = x.shape
+    return jnp.moveaxis(x, 0, 2).reshape(b, h, nb * size, *rest)[:, :, :n]
 
 
 def _block_forward(qi, kh, vh, precision, dtype, return_probs=False):
@@ -83,7 +83,7 @@ def _chunked_heads(qh, kh, vh, chunk, precision, dtype):
     if n_blocks == 1:
         return _block_forward(qh, kh, vh, precision, dtype)
     out, lse = jax.lax.map(lambda qi: _block_forward(qi, kh, vh, precision, dtype), _to_blocks(qh, n_blocks, size))
-    return _from_blocks(out, n), _from_blocks(lse[..., None], n)[..., 0]
+    return _from_blocks(out, n), _from_blocks(lse, n)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
@@ -122,8 +122,7 @@ def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
     if n_blocks == 1:
         (dk, dv), dq = block((zeros, zeros), (qh, d_out, lse, delta))
         return dq, dk, dv
-    xs = (_to_blocks(qh, n_blocks, size), _to_blocks(d_out, n_blocks, size),
-          _to_blocks(lse[..., None], n_blocks, size)[..., 0], _to_blocks(delta[..., None], n_blocks, size)[..., 0])
+    xs = tuple(_to_blocks(x, n_blocks, size) for x in (qh, d_out, lse, delta))
     (dk, dv), dq = jax.lax.scan(block, (zeros, zeros), xs)
     return _from_blocks(dq, n), dk, dv
 

@@ -53,7 +53,7 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
         model_cfg = dataclasses.replace(model_cfg, vit=dataclasses.replace(model_cfg.vit, compute_dtype=compute_dtype))
     config = NavConfig(model_cfg, cfg, int(resolution or model.resolution))
     g = config.resolution // model_cfg.vit.patch_size
-    pos = jax.jit(vit.pos_embed_for, static_argnums=(1, 2))(model.params["backbone"], (g, g), model_cfg.vit)
+    pos = vit.pos_embed_for(model.params["backbone"], (g, g), model_cfg.vit)
     params = model.params
     if model_cfg.vit.compute_dtype is not None:  # the backbone's kernels cast once, not on every frame
         params = {**params, "backbone": vit.cast_kernels(params["backbone"], model_cfg.vit.compute_dtype)}
