@@ -7,7 +7,7 @@ Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf
 count, same weights: random DINO-initialised ViT + MLP head), so peak RSS is the pipeline's own. Timed: the whole
 per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
-- PyTorch: cv2.resize + numpy normalise + the reference ViT forward (tests/torch_dino_reference.py, DINO's
+- PyTorch: cv2.resize + numpy normalise + the reference ViT forward (convert/torch_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
 Timing is paired: each of `--reps` rounds runs a burst of frames (~0.3 s; its mean is the round's time) in
 every worker back to back (the others wait idle), then a 2048^2 f32 matmul in each, so a shared or throttled
@@ -94,8 +94,7 @@ def pipeline_torch(depth: int, r: int):
     import cv2
     import torch
 
-    sys.path.insert(0, str(ROOT / "tests"))
-    from torch_dino_reference import VisionTransformer
+    from convert.torch_reference import VisionTransformer
 
     torch.manual_seed(0)
     backbone = VisionTransformer(depth=depth).eval()

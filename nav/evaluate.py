@@ -4,7 +4,7 @@
     python -m nav.evaluate --baseline hsv --scene lane --laps 5 [--resolution 480] [--sim-resolution 640x480]
                            [--latency-frames N] [--delay] [--max-seconds 150] [--ranges dt-core|sim]
 
-Scenes: lane -> nav/sim/maps/vitjax_loop.yaml, obstacles -> vitjax_obstacles.yaml. --laps N drives N // 2
+Scenes: lane -> sim/maps/vitjax_loop.yaml, obstacles -> vitjax_obstacles.yaml. --laps N drives N // 2
 outer laps then the rest inner (5 = the paper's 2 outer + 3 inner), one episode per direction, each started
 on the lane centre of the loop's first straight tile; --outer/--inner set them directly. A lap is one
 loop length of progress along the road axis (nav/infractions.py: Track, Progress).
@@ -32,7 +32,7 @@ import sys
 import time
 
 from nav import infractions as inf
-from nav.sim.client import MAPS_DIR, SimClient, SimError
+from sim.client import MAPS_DIR, SimClient, SimError
 
 SCENES = {"lane": "vitjax_loop", "obstacles": "vitjax_obstacles"}
 AHEAD = 0.1  # m: recovery pose ahead of the last on-road position

@@ -109,7 +109,7 @@ class SimDrive:
     exhausted = False
 
     def __init__(self, map_name: str, width: int = 640, height: int = 480, seed: int = 0):
-        from nav.sim.client import SimClient
+        from sim.client import SimClient
 
         self.sim = SimClient(map_name=map_name, width=width, height=height, seed=seed)
         self._frame = self.sim.reset(seed=seed)

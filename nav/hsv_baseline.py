@@ -105,7 +105,7 @@ def patch_labels(labels: np.ndarray, resolution: int, min_fraction: float = 0.25
 def check(ranges: str, resolution: int, poses: int, sim=None) -> dict:
     """Detection quality on simulator frames of vitjax_loop (or of `sim`, an open SimClient): pixel and
     patch recall / precision against the simulator's labels."""
-    from nav.sim.client import SimClient
+    from sim.client import SimClient
 
     own = sim is None
     if own:
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
         p.error("nothing to do: pass --check")
     if args.resolution <= 0 or args.resolution % 8 or args.poses < 1:
         p.error("--resolution must be a positive multiple of 8 and --poses >= 1")
-    from nav.sim.client import SimError
+    from sim.client import SimError
 
     try:
         result = check(args.ranges, args.resolution, args.poses)

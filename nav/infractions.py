@@ -1,12 +1,12 @@
 """Lane geometry, infraction detection and lap counting for closed-loop evaluation (no simulator needed).
 
-    track = Track.from_map("nav/sim/maps/vitjax_loop.yaml")
+    track = Track.from_map("sim/maps/vitjax_loop.yaml")
     s, u = track.project(x, z)             # arclength along the loop (m), lateral offset from the road axis
     x, z, a = track.lane_pose(s, +1)       # right-lane centre pose, driving the outer (+1) or inner (-1) loop
     minor = MinorDetector(track, +1, allow_yellow=False); event = minor.update(t, x, z, angle)
     major = MajorDetector(contact_is_minor=False); reason = major.update(t, info, progress)
 
-Geometry (map files of nav/sim/maps): every road tile is written KIND/D with D the heading (N/E/S/W) of a
+Geometry (map files of sim/maps): every road tile is written KIND/D with D the heading (N/E/S/W) of a
 robot driving it counter-clockwise = the outer loop; x grows with the tile column, z with the row, heading
 a points along (cos a, -sin a). For progress and recovery poses the road axis is a closed polyline:
 straight tiles through the tile centre, curves as quarter circles of radius 0.5 tile around the corner

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
 
     import vitjax
     from nav import frame_sources, overlay, policy, robot_loop
-    from nav.sim.client import SimError
+    from sim.client import SimError
 
     try:
         if args.rate <= 0:

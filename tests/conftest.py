@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # torch_dino_reference
 
 # Measured max-abs differences, printed at the end of the run (the numbers our notes report).
 PARITY: dict[str, float] = {}
@@ -19,7 +18,7 @@ PARITY: dict[str, float] = {}
 def reference():
     torch = pytest.importorskip("torch")
     torch.set_num_threads(os.cpu_count() or 1)
-    from torch_dino_reference import random_reference
+    from convert.torch_reference import random_reference
 
     return random_reference(depth=12, seed=0)
 

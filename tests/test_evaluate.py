@@ -1,7 +1,7 @@
 """Closed-loop evaluation harness (nav/evaluate.py) and its trajectory plot (nav/trajectory_plot.py).
 
 Run from the repo root:  /work/venv/bin/python -m pytest -q tests/test_evaluate.py
-Simulator tests (160x120 camera, short episodes) need the simulator venv (`bash nav/sim/setup.sh`); without
+Simulator tests (160x120 camera, short episodes) need the simulator venv (`bash sim/setup.sh`); without
 it they skip, saying so. The CLI argument tests need no simulator.
 """
 from __future__ import annotations
@@ -20,10 +20,10 @@ import pytest
 from nav import evaluate as ev
 from nav import trajectory_plot
 from nav.hsv_baseline import HsvPolicy
-from nav.sim import client as simclient
+from sim import client as simclient
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
-                               reason="simulator venv missing: run `bash nav/sim/setup.sh`")
+                               reason="simulator venv missing: run `bash sim/setup.sh`")
 
 
 class Oracle:
@@ -124,7 +124,7 @@ def test_a_robot_that_never_moves_is_stuck():
 @pytest.fixture(scope="module")
 def sim():
     if not simclient.available():
-        pytest.skip("simulator venv missing: run `bash nav/sim/setup.sh`")
+        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
     with simclient.SimClient("vitjax_loop", 160, 120) as s:
         yield s
 

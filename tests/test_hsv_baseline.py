@@ -1,7 +1,7 @@
 """The HSV line-detection baseline (nav/hsv_baseline.py): masks, patch class map, steering, simulator frames.
 
 Run from the repo root:  /work/venv/bin/python -m pytest -q tests/test_hsv_baseline.py
-The simulator tests need the simulator venv (`bash nav/sim/setup.sh`); without it they skip, saying so.
+The simulator tests need the simulator venv (`bash sim/setup.sh`); without it they skip, saying so.
 """
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from nav import hsv_baseline as hb
-from nav.sim import client as simclient
+from sim import client as simclient
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
-                               reason="simulator venv missing: run `bash nav/sim/setup.sh`")
+                               reason="simulator venv missing: run `bash sim/setup.sh`")
 BG, YELLOW, WHITE = 0, 1, 2
 
 

@@ -12,8 +12,8 @@ import pytest
 from nav import infractions as inf
 
 T = 0.585
-LOOP = "nav/sim/maps/vitjax_loop.yaml"
-OBSTACLES = "nav/sim/maps/vitjax_obstacles.yaml"
+LOOP = "sim/maps/vitjax_loop.yaml"
+OBSTACLES = "sim/maps/vitjax_obstacles.yaml"
 
 
 @pytest.fixture(scope="module")

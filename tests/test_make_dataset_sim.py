@@ -5,10 +5,10 @@ import filecmp
 import numpy as np
 import pytest
 
-from nav.sim import client
+from sim import client
 from train import make_dataset, voc_writer
 
-pytestmark = pytest.mark.skipif(not client.available(), reason="simulator venv missing: bash nav/sim/setup.sh")
+pytestmark = pytest.mark.skipif(not client.available(), reason="simulator venv missing: bash sim/setup.sh")
 
 
 def make(out, *extra):

@@ -1,7 +1,7 @@
-"""Tests of the Duckietown simulator bridge (nav/sim): client/server, labels, robustness, maps.
+"""Tests of the Duckietown simulator bridge (sim): client/server, labels, robustness, maps.
 
 Run from the repo root with the main venv:  python -m pytest tests/test_sim_bridge.py
-They need the simulator venv (`bash nav/sim/setup.sh`); without it they skip, saying so.
+They need the simulator venv (`bash sim/setup.sh`); without it they skip, saying so.
 """
 from __future__ import annotations
 
@@ -16,11 +16,11 @@ import time
 import numpy as np
 import pytest
 
-from nav.sim import client as simclient
-from nav.sim.client import INFO_KEYS, SimClient, SimError
+from sim import client as simclient
+from sim.client import INFO_KEYS, SimClient, SimError
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
-                               reason="simulator venv missing: run `bash nav/sim/setup.sh`")
+                               reason="simulator venv missing: run `bash sim/setup.sh`")
 T = 0.585  # tile size, m
 BG, YELLOW, WHITE, BOT, SIGN, DUCK = range(6)
 
@@ -78,7 +78,7 @@ def wait_gone(pids, timeout=3.0) -> list[int]:
 def obstacles():
     """One 640x480 server on our obstacle map, shared by the label tests."""
     if not simclient.available():
-        pytest.skip("simulator venv missing: run `bash nav/sim/setup.sh`")
+        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
     with SimClient(map_name="vitjax_obstacles") as sim:
         sim.reset(seed=0)
         yield sim
@@ -92,7 +92,7 @@ def show_only(sim, index):
 # ---- arguments and setup errors (no simulator needed) ------------------------------------------------
 def test_missing_venv_is_a_one_line_error(monkeypatch, tmp_path):
     monkeypatch.setenv("VITJAX_SIM_VENV", str(tmp_path / "nope"))
-    with pytest.raises(SimError, match="bash nav/sim/setup.sh") as e:
+    with pytest.raises(SimError, match="bash sim/setup.sh") as e:
         SimClient()
     assert "\n" not in str(e.value)
 
@@ -113,7 +113,7 @@ def test_unknown_map_is_a_one_line_error():
 
 @needs_sim
 def test_map_from_a_yaml_path(tmp_path):
-    """Any map file can be given by path; it need not be in nav/sim/maps or the package."""
+    """Any map file can be given by path; it need not be in sim/maps or the package."""
     src = os.path.join(os.path.dirname(simclient.__file__), "maps", "vitjax_loop.yaml")
     path = tmp_path / "my_own_map.yaml"
     path.write_text(open(src).read())
@@ -302,7 +302,7 @@ def test_no_orphans_after_close():
 def test_no_orphans_when_the_client_process_is_killed():
     code = textwrap.dedent("""
         import os, sys
-        from nav.sim.client import SimClient
+        from sim.client import SimClient
         sim = SimClient(map_name="vitjax_loop", width=64, height=48)
         sim.reset(seed=0)
         kids = [p for p in os.listdir("/proc") if p.isdigit() and os.path.exists(f"/proc/{p}/stat")

@@ -58,7 +58,7 @@ def _torch_loss(ref, head, images, labels):
 @pytest.fixture()
 def setup():
     torch = pytest.importorskip("torch")
-    from torch_dino_reference import random_reference
+    from convert.torch_reference import random_reference
 
     ref = random_reference(depth=1, seed=3)
     cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", C))

@@ -103,7 +103,7 @@ def test_peaked_attention_is_as_exact_as_torch_float32():
     import copy
 
     import torch
-    from torch_dino_reference import random_reference
+    from convert.torch_reference import random_reference
 
     from convert import dino_names
 

@@ -3,7 +3,7 @@
     python -m train.bench_steps --resolution 240 480 --blocks 3 [--batch-size 1] [--steps 5] [--torch]
 
 Random backbone and data (timing does not depend on the weights); the first call (compilation) is excluded.
---torch also times the same steps in PyTorch (the reference ViT of tests/torch_dino_reference.py + an
+--torch also times the same steps in PyTorch (the reference ViT of convert/torch_reference.py + an
 nn.Sequential MLP head, NLL; head phase: backbone under no_grad, Adam on the head; finetune: AdamW on all), in
 the same process and thread count, and prints patches/s of both and their ratio.
 """
@@ -41,8 +41,7 @@ def time_torch(phase, blocks, images, labels, n):
 
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from torch_dino_reference import VisionTransformer
+    from convert.torch_reference import VisionTransformer
 
     backbone = VisionTransformer(depth=blocks)
     head = torch.nn.Sequential(torch.nn.Linear(384, 200), torch.nn.ReLU(), torch.nn.Linear(200, 100),

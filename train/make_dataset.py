@@ -3,9 +3,9 @@
     python -m train.make_dataset sim --out data/duckietown_sim --n 100 --seed 42 [--maps vitjax_loop vitjax_obstacles] [--resolution 480]
     python -m train.make_dataset labelme --in my_annotations/ --out data/my_duckietown
 
-`sim` renders frames from the Duckietown simulator (needs `bash nav/sim/setup.sh` once) at poses spread along
+`sim` renders frames from the Duckietown simulator (needs `bash sim/setup.sh` once) at poses spread along
 the lanes with realistic offsets and heading errors, with per-pixel labels from the simulator's own scene
-(nav/sim). `labelme` imports labelme JSON files (the authors' real-data path). Both split 70/15/15 with
+(sim). `labelme` imports labelme JSON files (the authors' real-data path). Both split 70/15/15 with
 `--seed` (default 42), write atomically, and refuse bad input with one line and exit code 2.
 """
 

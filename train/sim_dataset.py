@@ -5,7 +5,7 @@ the right lane of a random road tile, offset up to 8 cm from the lane centre and
 the lane direction (the spread a lane-following robot sees, including its mistakes). On maps with objects,
 8 such poses are tried and the one that sees the most object pixels is kept, so obstacles are in view. With domain
 randomisation on, the simulator also varies lighting, textures and camera pose per episode. Labels come
-from the simulator's scene (nav/sim/labelpass.py), not from colours.
+from the simulator's scene (sim/labelpass.py), not from colours.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from nav.sim.client import SimClient
+from sim.client import SimClient
 from train import voc_writer
 
 MAX_OFFSET_M = 0.08

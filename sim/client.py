@@ -1,13 +1,13 @@
 """Client for the Duckietown simulator server, used from the MAIN venv (numpy only, no gym).
 
-    from nav.sim.client import SimClient
+    from sim.client import SimClient
     with SimClient(map_name="vitjax_loop", width=640, height=480) as sim:
         frame = sim.reset(seed=0)                 # (H, W, 3) uint8 RGB
         frame, info = sim.step(0.2, 0.0)          # DuckietownEnv [v, omega] (+ omega turns left)
         labels = sim.labels()                     # (H, W) uint8, classes of CLASSES below
         frame, info = sim.set_pose(x, z, angle)   # teleport (metres, radians; see server.py)
 
-The server runs in the simulator's own venv (`bash nav/sim/setup.sh` creates it; VITJAX_SIM_VENV overrides
+The server runs in the simulator's own venv (`bash sim/setup.sh` creates it; VITJAX_SIM_VENV overrides
 its path) under its own Xvfb. Every failure is a `SimError` with a one-line message. The server lives in its
 own process group, which close() (also via `with`, atexit and garbage collection) kills; the server itself
 exits when its stdin closes or its parent disappears, so no process outlives the client.
@@ -25,12 +25,12 @@ import weakref
 
 import numpy as np
 
-from nav.sim import protocol
+from sim import protocol
 from vitjax.classes import CLASS_NAMES
 
 CLASSES = list(CLASS_NAMES)  # the server (sim venv, no vitjax) keeps its own copy in labelpass.py
 HERE = os.path.dirname(os.path.abspath(__file__))
-REPO = os.path.dirname(os.path.dirname(HERE))
+REPO = os.path.dirname(HERE)
 MAPS_DIR = os.path.join(HERE, "maps")
 INFO_KEYS = ("pos", "angle", "lane", "on_road", "collision", "done", "done_code", "step", "time",
              "speed", "tile")
@@ -45,7 +45,7 @@ def venv_python() -> str:
     venv = os.environ.get("VITJAX_SIM_VENV", os.path.join(REPO, ".simvenv"))
     py = os.path.join(venv, "bin", "python")
     if not os.access(py, os.X_OK):
-        raise SimError(f"simulator venv missing ({venv}): run `bash nav/sim/setup.sh`")
+        raise SimError(f"simulator venv missing ({venv}): run `bash sim/setup.sh`")
     return py
 
 

@@ -1,8 +1,8 @@
 """gym-duckietown server: runs INSIDE the simulator venv, spoken to over its stdin/stdout pipes.
 
-Started by nav/sim/client.py (never by hand in normal use). To try it by hand:
-    .simvenv/bin/python nav/sim/server.py < requests.bin > replies.bin
-Framing is nav/sim/protocol.py. Imports only stdlib, numpy, cv2 and gym_duckietown (no jax, no project
+Started by sim/client.py (never by hand in normal use). To try it by hand:
+    .simvenv/bin/python sim/server.py < requests.bin > replies.bin
+Framing is sim/protocol.py. Imports only stdlib, numpy, cv2 and gym_duckietown (no jax, no project
 packages): the simulator needs numpy 1.23, which cannot live next to JAX.
 
 It starts its own Xvfb on a free display (-displayfd) and exits when stdin closes, when its parent
@@ -57,7 +57,7 @@ class Sim:
         elif os.path.isfile(os.path.join(MAPS_DIR, map + ".yaml")):
             shims.register_map(os.path.join(MAPS_DIR, map + ".yaml"))
         if not shims.map_exists(name):
-            raise ValueError(f"unknown map {map!r}: not a .yaml file, not in nav/sim/maps, "
+            raise ValueError(f"unknown map {map!r}: not a .yaml file, not in sim/maps, "
                              "not a gym-duckietown map")
         for key, val in (("width", width), ("height", height)):
             if not isinstance(val, int) or not 16 <= val <= 2048:

@@ -2,12 +2,12 @@
 # Set up the Duckietown simulator for vitjax, idempotently, from the project's own files:
 #   1. Debian packages xvfb libgl1-mesa-dri libglu1-mesa (apt-get, as root; `apt-get update` only if
 #      the install fails without it),
-#   2. a python3.11 venv at $VITJAX_SIM_VENV (default <repo>/.simvenv) with nav/sim/requirements.txt,
+#   2. a python3.11 venv at $VITJAX_SIM_VENV (default <repo>/.simvenv) with sim/requirements.txt,
 #   3. a smoke check: the server's --selftest (own Xvfb, one frame, one label map).
-# Usage: bash nav/sim/setup.sh            (re-running is cheap: pip is skipped when nothing changed)
+# Usage: bash sim/setup.sh            (re-running is cheap: pip is skipped when nothing changed)
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-REPO="$(cd "$HERE/../.." && pwd)"
+REPO="$(cd "$HERE/.." && pwd)"
 VENV="${VITJAX_SIM_VENV:-$REPO/.simvenv}"
 PY="${VITJAX_SIM_PYTHON:-python3.11}"
 REQ="$HERE/requirements.txt"
