@@ -15,9 +15,8 @@ import sys
 from pathlib import Path
 
 from convert import checkpoint_reader, dino_names
-from vitjax import backbone_store, vit
-
-EXIT_REFUSED = 2
+from vitjax import param_tree, vit
+from vitjax.cli_exit import EXIT_REFUSED
 
 
 class ConversionError(ValueError):
@@ -32,7 +31,7 @@ def select(sd: dict, blocks: int | None) -> tuple[dict, vit.ViTConfig, int]:
     if depth > 12:
         raise ConversionError(f"the checkpoint has {depth} blocks; ViT-S/8 has at most 12")
     found = {k: v.shape for k, v in sd.items()}
-    report = backbone_store.mismatch_report(found, dino_names.dino_shapes(vit.ViTConfig(depth=depth)))
+    report = param_tree.mismatch_report(found, dino_names.dino_shapes(vit.ViTConfig(depth=depth)))
     if report:
         raise ConversionError(f"not a DINO ViT-S/8 ({depth} blocks) state_dict: {report}")
     n = depth if blocks is None else blocks
@@ -59,7 +58,7 @@ def convert(checkpoint, out, blocks: int | None = None, overwrite: bool = False)
         "source_depth": depth,
         "dropped_keys": dropped,
     }
-    backbone_store.save(out, params, config, source, overwrite=overwrite)
+    vit.save(out, params, config, source, overwrite=overwrite)
     return source | {"depth": config.depth, "param_count": vit.param_count(params)}
 
 

@@ -18,6 +18,7 @@ import jax
 
 from convert import dino_names
 from vitjax import vit
+from vitjax.cli_exit import EXIT_REFUSED
 
 
 def main(argv=None) -> int:
@@ -28,7 +29,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not 1 <= args.depth <= 12:
         print(f"random_dino: error: --depth must be 1..12, got {args.depth}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     import torch
 
     params = vit.init(jax.random.key(args.seed), vit.ViTConfig(depth=args.depth))

@@ -98,6 +98,15 @@ class VisionTransformer(nn.Module):
         return self.norm(x), attn
 
 
+def mlp_head(widths) -> nn.Sequential:
+    """The authors' patch head for layer widths (in, hidden..., C), e.g. `vitjax.heads.HeadConfig().widths`:
+    Linear, then ReLU + Linear per further layer, then LogSoftmax (Linear indices 0, 2, 4 as vitjax.heads)."""
+    layers = [nn.Linear(widths[0], widths[1])]
+    for a, b in zip(widths[1:-1], widths[2:]):
+        layers += [nn.ReLU(), nn.Linear(a, b)]
+    return nn.Sequential(*layers, nn.LogSoftmax(-1))
+
+
 def random_reference(depth=12, seed=0, qkv_std=0.06) -> VisionTransformer:
     """DINO-shaped model with weights that make parity meaningful: non-trivial LayerNorm affines, non-zero
     biases, and qkv weights large enough that attention is far from uniform (std 0.06: logits of std ~2;

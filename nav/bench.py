@@ -1,6 +1,7 @@
 """The paper's Table I on this machine: vitjax next to the PyTorch pipeline the authors ran.
 
     python -m nav.bench --json runs/bench.json                   # ViT 1 and 3 blocks at 240, 480, 960
+    python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
@@ -15,14 +16,14 @@ machine slows both sides of a pair alike. Reported: median and spread of the rou
 per-round vitjax/PyTorch ratios, compile time, achieved GFLOP/s (analytic FLOPs) and its median share of the
 same round's matmul GFLOP/s.
 PyTorch at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960.
+The JSON starts with the run record (command, commit, machine, date: vitjax/run_record.py); results/render.py
+turns results/bench.json and results/bench_960.json into the README's Table I.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import subprocess
 import sys
@@ -31,18 +32,31 @@ from pathlib import Path
 
 import numpy as np
 
+from vitjax import controller, heads, preprocess, vit
+from vitjax.classes import CLASS_NAMES
+from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.resolution import resolution_error
+
 ROOT = Path(__file__).resolve().parents[1]
-HEAD_WIDTHS = (384, 200, 100, 7)
+# Both pipelines run the project's model and controller: the default ViT-S/8, the authors' MLP head over the
+# project's classes, and the deployed lane controller (the PyTorch side re-does the latter in numpy).
+HEAD = heads.HeadConfig("mlp", len(CLASS_NAMES))
+HEAD_WIDTHS = HEAD.widths
+CONTROL = controller.ControllerConfig(task="lane")
 FRAMEWORKS = ("vitjax", "vitjax-bf16", "torch")
+# Rough peak of the PyTorch reference at 960 (not measured): its dense (6, 14401, 14401) f32 attention is ~5 GB
+# per matrix, and about four are alive at once (scores, scaled scores, softmax, the previous block's attention).
+TORCH_960_GB = 21
 
 
 def model_flops(depth: int, r: int) -> float:
     """Multiply-adds x 2 of one forward (ViT + MLP head) at R x R."""
-    n = 1 + (r // 8) ** 2
-    d, m = 384, 1536
+    v = vit.ViTConfig(depth=depth)
+    n = 1 + (r // v.patch_size) ** 2
+    d, m = v.dim, v.mlp_dim
     per_block = 2 * n * d * 3 * d + 2 * 2 * n * n * d + 2 * n * d * d + 2 * 2 * n * d * m
     head = 2 * (n - 1) * sum(a * b for a, b in zip(HEAD_WIDTHS[:-1], HEAD_WIDTHS[1:]))
-    return 2 * (n - 1) * 192 * d + depth * per_block + head
+    return 2 * (n - 1) * 3 * v.patch_size**2 * d + depth * per_block + head  # patch embedding: 3 * 8 * 8 in
 
 
 def _stats(times):
@@ -68,13 +82,13 @@ def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
     """(run one frame, run one 2048^2 f32 matmul, info): `vitjax.nav.step` on the bundled frame."""
     import jax
 
-    from vitjax import heads, nav, segmenter, vit
+    from vitjax import nav, segmenter
 
-    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=depth), heads.HeadConfig("mlp", 7))
+    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=depth), HEAD)
     key = jax.random.key(0)
     params = {"backbone": vit.init(key, cfg.vit), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
-    model = segmenter.Segmenter(params, cfg, tuple(range(7)), r, {})
-    pilot = nav.pilot(model, task="lane", resolution=r, compute_dtype=compute_dtype)
+    model = segmenter.Segmenter(params, cfg, CLASS_NAMES, r, {})
+    pilot = nav.pilot(model, task=CONTROL.task, resolution=r, compute_dtype=compute_dtype)
     frame, phi = jax.device_put(_frame()), nav.initial_state()
     a = jax.random.normal(key, (2048, 2048))
     mm = jax.jit(lambda a: a @ a)
@@ -89,23 +103,43 @@ def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
             memory)
 
 
+def numpy_controller(gh: int, gw: int, config: controller.ControllerConfig = CONTROL):
+    """The deployed agent's proportional controller in numpy, as the authors' pipeline ran it after torch:
+    (gh, gw) int class map -> omega (rad/s). Class weights, region of interest, halves and limits all come
+    from `config` and `controller.region_coverage`, so it computes `vitjax.controller.steer`'s omega
+    (tests/test_bench.py checks both signs, saturation and ignored patches)."""
+    if config.form != "proportional":
+        raise ValueError(f"the numpy controller is the proportional form, got {config.form!r}")
+    rows, left_cols, right_cols = controller.region_coverage(gh, gw, config)
+    left_cover, right_cover = rows * left_cols, rows * right_cols  # (gh, gw) each
+    w_left = np.asarray(config.class_weights("left"), np.float32)
+    w_right = np.asarray(config.class_weights("right"), np.float32)
+    per_cell = (config.display / gh) * (config.display / gw) * config.cell_weight  # display pixels x weight
+
+    def omega(labels) -> float:
+        ids, valid = np.clip(labels, 0, len(w_left) - 1), labels >= 0  # -1 (ignore) weighs nothing
+        left = np.sum(np.where(valid, w_left[ids], 0.0) * left_cover) * per_cell
+        right = np.sum(np.where(valid, w_right[ids], 0.0) * right_cover) * per_cell
+        steer = right - left
+        return float(np.sign(steer) * min(abs(steer), config.steer_max) / config.steer_max * config.omega_max)
+
+    return omega
+
+
 def pipeline_torch(depth: int, r: int):
     """The authors' per-frame pipeline: cv2 resize, numpy normalise, torch ViT + head, numpy controller."""
     import cv2
     import torch
 
-    from convert.torch_reference import VisionTransformer
+    from convert.torch_reference import VisionTransformer, mlp_head
 
     torch.manual_seed(0)
     backbone = VisionTransformer(depth=depth).eval()
-    w = HEAD_WIDTHS
-    head = torch.nn.Sequential(torch.nn.Linear(w[0], w[1]), torch.nn.ReLU(), torch.nn.Linear(w[1], w[2]),
-                               torch.nn.ReLU(), torch.nn.Linear(w[2], w[3]), torch.nn.LogSoftmax(-1)).eval()
-    mean, std = np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)
+    head = mlp_head(HEAD_WIDTHS).eval()
+    mean, std = preprocess.IMAGENET_MEAN, preprocess.IMAGENET_STD
     frame = _frame()
-    g = r // 8
-    roi = np.zeros((g, g), bool)
-    roi[int(round(5 / 8 * g)):] = True
+    g = r // backbone.patch
+    control = numpy_controller(g, g)
 
     def run():
         x = cv2.resize(frame, (r, r), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
@@ -113,10 +147,7 @@ def pipeline_torch(depth: int, r: int):
         with torch.no_grad():
             tokens, _ = backbone(x)
             labels = head(tokens[0, 1:]).argmax(-1).numpy().reshape(g, g)
-        left = np.sum((labels[:, : g // 2] == 1) & roi[:, : g // 2]) * 3.0  # the agent's numpy controller
-        right = np.sum((labels[:, g // 2 :] == 2) & roi[:, g // 2 :]) * 1.5
-        steer = (right - left) * (480 / g) ** 2 * 0.01
-        return np.sign(steer) * min(abs(steer), 300) / 300 * 6.0
+        return control(labels)
 
     a = torch.randn(2048, 2048)
     return run, lambda: a @ a, {"threads": torch.get_num_threads()}, dict
@@ -127,7 +158,7 @@ def serve(framework: str, depth: int, r: int) -> int:
     `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
     if framework not in FRAMEWORKS:
         print(f"bench worker: unknown framework {framework!r}, expected one of {FRAMEWORKS}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     t0 = time.perf_counter()
     if framework == "torch":
         run, matmul, info, memory = pipeline_torch(depth, r)
@@ -220,24 +251,11 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
                 pairs = [t / j for j, t in zip(times[fw], times["torch"])]
                 out[fw]["paired_ratios"] = pairs
                 out[fw]["ratio"] = float(np.median(pairs))
+                out[fw]["ratio_range"] = [float(min(pairs)), float(max(pairs))]
     finally:
         for w in workers.values():
             w.close()
     return out
-
-
-def machine() -> dict:
-    """What the numbers were measured on: CPU model, count and the matmul-relevant ISA extensions."""
-    info = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return info
-    models = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")]
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    info["cpu_model"] = models[0] if models else ""
-    info["isa"] = sorted(f for f in flags if f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
-    return info
 
 
 def main(argv=None) -> int:
@@ -253,11 +271,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.worker:
         return serve(args.worker[0], int(args.worker[1]), int(args.worker[2]))
-    bad = [r for r in args.resolutions if r <= 0 or r % 8] + [d for d in args.depths if not 1 <= d <= 12]
-    if bad or args.reps < 1:
-        print(f"bench: error: resolutions must be multiples of 8, depths 1..12, reps >= 1 (got {bad or args.reps})",
-              file=sys.stderr)
-        return 2
+    # One line naming the first bad value (the old combined line did not say which flag was wrong).
+    errors = [resolution_error(r, "--resolutions") for r in args.resolutions]
+    errors += [f"--depths must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
+    errors += [f"--reps must be >= 1, got {args.reps}"] if args.reps < 1 else []
+    errors = [e for e in errors if e]
+    if errors:
+        print(f"bench: error: {errors[0]}", file=sys.stderr)
+        return EXIT_REFUSED
     rows = []
     print(f"{'model':12s} {'R':>4s} {'patches':>7s} {'params':>10s} {'vitjax im/s':>11s} {'torch im/s':>10s} "
           f"{'ratio':>5s} {'bf16 im/s':>9s} {'ratio':>5s} {'jax MB':>6s} {'torch MB':>8s} {'GFLOP/s':>7s} "
@@ -269,7 +290,10 @@ def main(argv=None) -> int:
             if not args.no_torch and (r < 960 or args.torch_960):
                 frameworks.append("torch")
             row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
-                   "output": r // 8, "patches": (r // 8) ** 2} | measure_row(depth, r, args.reps, frameworks)
+                   "output": r // 8, "patches": (r // 8) ** 2, "gflop_per_frame": model_flops(depth, r) / 1e9}
+            row |= measure_row(depth, r, args.reps, frameworks)
+            if not args.no_torch and "torch" not in frameworks:
+                row["torch"] = {"skipped": "dense attention; --torch-960 runs it", "estimated_peak_gb": TORCH_960_GB}
             j, b, t = row["vitjax"], row.get("vitjax-bf16", {}), row.get("torch", {})
             if "ratio" in j:
                 row["ratio"] = j["ratio"]
@@ -282,10 +306,11 @@ def main(argv=None) -> int:
             for fw in frameworks:
                 if "error" in row.get(fw, {}):
                     print(f"  {fw}: {row[fw]['error']}", flush=True)
-    report = {"machine": machine(), "reps": args.reps, "rows": rows}
     if args.json:
+        from vitjax import run_record
+
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        run_record.write(args.json, {"reps": args.reps, "rows": rows}, "nav.bench", argv)
         print(f"wrote {args.json}")
     return 0
 

@@ -20,11 +20,12 @@ policy's last 20 measured call times (the first call, with compilation, is a war
 a slow model steers less often, as on the robot; --latency-frames N fixes k. --delay also applies each
 command only after the compute time (the previous command keeps running meanwhile).
 Python: result = evaluate(policy, scene="lane", outer=2, inner=3) with any policy (nav/policy.py).
+--json starts with the run record (command, commit, machine, date: vitjax/run_record.py); the README's Tables
+II and III are rendered from such files in results/closed_loop/ (python -m results.render).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -33,6 +34,8 @@ import time
 
 from nav import infractions as inf
 from sim.client import MAPS_DIR, SimClient, SimError
+from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.resolution import resolution_error
 
 SCENES = {"lane": "vitjax_loop", "obstacles": "vitjax_obstacles"}
 AHEAD = 0.1  # m: recovery pose ahead of the last on-road position
@@ -198,7 +201,7 @@ def table(result: dict, model: str, resolution) -> str:
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
         print(f"evaluate: error: {message}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(EXIT_REFUSED)
 
 
 def _size(text: str):
@@ -233,8 +236,8 @@ def main(argv=None) -> int:
     inner = a.inner if a.inner is not None else (a.laps - a.laps // 2 if a.outer is None else 0)
     if a.laps < 1 or outer < 0 or inner < 0 or outer + inner < 1:
         p.error("need at least one lap (--laps >= 1, --outer/--inner >= 0)")
-    if a.resolution is not None and (a.resolution <= 0 or a.resolution % 8):
-        p.error(f"--resolution must be a positive multiple of 8, got {a.resolution}")
+    if a.resolution is not None and (bad := resolution_error(a.resolution, "--resolution")):
+        p.error(bad)
     if a.latency_frames is not None and not 1 <= a.latency_frames <= 300:
         p.error(f"--latency-frames must be 1..300, got {a.latency_frames}")
     if not a.max_seconds > 0:
@@ -245,11 +248,11 @@ def main(argv=None) -> int:
     if a.run:
         import vitjax
         from nav.policy import vit_policy
-        from vitjax.segmenter import ModelFormatError
+        from vitjax.store import CheckpointFormatError
 
         try:
             model = vitjax.load(a.run)
-        except (ModelFormatError, OSError) as e:
+        except (CheckpointFormatError, OSError) as e:
             p.error(str(e))
         policy = vit_policy(model, task=a.scene, resolution=a.resolution)
         name, res = f"vit-{model.config.vit.depth}", a.resolution or model.resolution
@@ -267,7 +270,8 @@ def main(argv=None) -> int:
         return 1
     print(table(result, name, res))
     image = result.pop("top_down")
-    result.update(model=name, resolution=res, sim_resolution=list(a.sim_resolution), source=a.run or a.baseline)
+    result.update(model=name, resolution=res, sim_resolution=list(a.sim_resolution), source=a.run or a.baseline,
+                  max_seconds=a.max_seconds, latency_frames=a.latency_frames, delay=a.delay)
     if a.plot:
         from nav import trajectory_plot
 
@@ -275,8 +279,9 @@ def main(argv=None) -> int:
                                                           result["runs"]))
         print(f"wrote {a.plot}")
     if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(result, fh, indent=1)
+        from vitjax import run_record
+
+        run_record.write(a.json, result, "nav.evaluate", argv, indent=1)
         print(f"wrote {a.json}")
     return 0
 

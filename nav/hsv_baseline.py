@@ -31,6 +31,7 @@ import numpy as np
 
 from vitjax import controller
 from vitjax.classes import CLASS_ID
+from vitjax.resolution import check_resolution, resolution_error
 
 RANGES = {  # name -> {class: (low HSV, high HSV)}, OpenCV scale (H 0..180, S and V 0..255)
     "dt-core": {"white-lane": ((0, 0, 150), (180, 100, 255)), "yellow-lane": ((25, 140, 100), (45, 255, 255))},
@@ -73,8 +74,7 @@ class HsvPolicy:
                  min_fraction: float = 0.25, **controller_args):
         if ranges not in RANGES:
             raise ValueError(f"ranges must be one of {sorted(RANGES)}, got {ranges!r}")
-        if resolution <= 0 or resolution % 8:
-            raise ValueError(f"resolution must be a positive multiple of 8, got {resolution}")
+        check_resolution(resolution)
         self.resolution, self.ranges, self.min_fraction = int(resolution), ranges, float(min_fraction)
         self.config = controller.ControllerConfig(task=task, **controller_args)
         self.reset()
@@ -139,8 +139,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not args.check:
         p.error("nothing to do: pass --check")
-    if args.resolution <= 0 or args.resolution % 8 or args.poses < 1:
-        p.error("--resolution must be a positive multiple of 8 and --poses >= 1")
+    # One message per flag, naming the value (the old combined line named neither).
+    if bad := resolution_error(args.resolution, "--resolution"):
+        p.error(bad)
+    if args.poses < 1:
+        p.error(f"--poses must be >= 1, got {args.poses}")
     from sim.client import SimError
 
     try:

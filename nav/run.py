@@ -15,8 +15,6 @@ import argparse
 import sys
 from pathlib import Path
 
-EXIT_REFUSED = 2
-
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nav.run", description=__doc__.split("\n")[0])
@@ -33,9 +31,10 @@ def main(argv=None) -> int:
     parser.add_argument("--commands", type=Path, default=None, help="JSON-lines command log (no simulator)")
     args = parser.parse_args(argv)
 
-    import vitjax
+    import vitjax  # imported after parsing, so that --help and usage errors stay quick
     from nav import frame_sources, overlay, policy, robot_loop
     from sim.client import SimError
+    from vitjax.cli_exit import EXIT_REFUSED
 
     try:
         if args.rate <= 0:
@@ -44,7 +43,7 @@ def main(argv=None) -> int:
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=args.compute_dtype)
         source = frame_sources.open_source(args.source)
-    except (ValueError, SimError) as e:  # SourceError, ModelFormatError, bad config
+    except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config
         print(f"nav.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     wheels = source if isinstance(source, frame_sources.SimDrive) else frame_sources.CommandLog(args.commands)

@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vitjax import attention_maps, backbone_store, preprocess, vit
-
-EXIT_REFUSED = 2
+from vitjax import attention_maps, preprocess, store, vit
+from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.resolution import check_resolution
 
 
 def read_frame(path: Path) -> np.ndarray:
@@ -66,17 +66,16 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/attention.png"))
     args = parser.parse_args(argv)
     try:
-        if args.resolution <= 0 or args.resolution % 8:
-            raise ValueError(f"--resolution must be a positive multiple of 8, got {args.resolution}")
+        check_resolution(args.resolution, "--resolution")
         params, config = vit.load(args.backbone)
         rgb = read_frame(args.frame)
-    except (ValueError, backbone_store.BackboneFormatError) as e:
+    except (ValueError, store.CheckpointFormatError) as e:
         print(f"show_attention: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
 
     r = args.resolution
     images = jnp.asarray(prepare(rgb, r))
-    forward = jax.jit(lambda p, x: vit.apply(p, x, config, return_attention="cls"))
+    forward = jax.jit(lambda p, x: vit.apply_with_attention(p, x, config, rows="cls"))
     t0 = time.perf_counter()
     tokens, attn = jax.block_until_ready(forward(params, images))
     compile_s = time.perf_counter() - t0

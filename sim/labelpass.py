@@ -19,7 +19,10 @@ import ctypes
 import cv2
 import numpy as np
 
+# A copy of vitjax.classes.CLASS_NAMES: this file runs in the simulator venv, which has no vitjax (nor jax).
+# tests/test_sim_bridge.py parses it and fails if the two lists ever differ.
 CLASSES = ["_background_", "yellow-lane", "white-lane", "duckiebot", "sign", "duck", "hand"]
+_ID = {name: i for i, name in enumerate(CLASSES)}
 _STEP = 36  # green = class * 36; 6 * 36 = 216 < 255, far apart enough to decode by rounding
 DRIVABLE = {"straight", "curve_left", "curve_right", "3way_left", "3way_right", "4way"}
 
@@ -27,12 +30,12 @@ DRIVABLE = {"straight", "curve_left", "curve_right", "3way_left", "3way_right", 
 def class_of_kind(kind: str) -> int:
     """Object kind in a map file -> project class. Other kinds (cone, barrier, house...) are background."""
     if kind == "duckie":
-        return 5
+        return _ID["duck"]
     if kind == "duckiebot":
-        return 3
+        return _ID["duckiebot"]
     if kind.startswith("sign") or kind == "trafficlight":
-        return 4
-    return 0
+        return _ID["sign"]
+    return _ID["_background_"]
 
 
 def tile_classes(texture_path: str) -> np.ndarray:
@@ -50,8 +53,8 @@ def tile_classes(texture_path: str) -> np.ndarray:
     yellow = cv2.morphologyEx(((h >= 15) & (h <= 40) & (s >= 52) & (v >= 100)).astype(np.uint8),
                               cv2.MORPH_CLOSE, kernel)
     out = np.zeros(h.shape, np.uint8)
-    out[yellow > 0] = 1
-    out[white > 0] = 2
+    out[yellow > 0] = _ID["yellow-lane"]
+    out[white > 0] = _ID["white-lane"]
     return out
 
 

@@ -37,7 +37,7 @@ def test_chunked_is_as_exact_as_softmax_then_matmul_on_peaked_attention(n, chunk
     """With 2x larger q and k (logits up to ~30, rows nearly one-hot) float32 itself is ~1e-5 off: normalising
     after the matmul must be about as close to float64 as DINO's softmax-then-matmul in float32 is. Measured over
     6 seeds: mean error 1.10-1.13x, max error 0.93-1.38x DINO's (at q, k scale 1: 1.22-1.30x mean, all < 1e-6),
-    the price of dividing once per output instead of once per probability (18% faster)."""
+    the price of dividing once per output instead of once per probability."""
     keys = jax.random.split(jax.random.key(n), 3)
     q, k, v = (2.0 * jax.random.normal(kk, (2, n, 6, 64)) for kk in keys)
     exact = _float64_attention(q, k, v)

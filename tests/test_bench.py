@@ -6,9 +6,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from nav import bench
+from vitjax import controller
+from vitjax.classes import CLASS_ID, CLASS_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,6 +24,7 @@ def test_tiny_benchmark_writes_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
     assert report["machine"]["cpus"] == os.cpu_count() and report["reps"] == 2
+    assert report["command"] == " ".join(["python", *cmd[1:]]) and "commit" in report  # the run record
     (row,) = report["rows"]
     assert (row["resolution"], row["output"], row["patches"]) == (64, 8, 64)
     assert row["vitjax"]["params"] == 2_151_168 + 384 * 200 + 200 + 200 * 100 + 100 + 100 * 7 + 7
@@ -43,7 +48,10 @@ def test_flop_count_matches_a_hand_count():
 
 def test_bad_arguments(capsys):
     assert bench.main(["--resolutions", "100"]) == 2
-    assert capsys.readouterr().err.count("\n") == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--resolutions must be a positive multiple of 8, got 100" in err
+    assert bench.main(["--depths", "13"]) == 2
+    assert capsys.readouterr().err == "bench: error: --depths must be 1..12, got 13\n"
 
 
 def test_a_failing_worker_is_reported_and_the_others_still_run():
@@ -52,3 +60,59 @@ def test_a_failing_worker_is_reported_and_the_others_still_run():
         "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
                  "('vitjax', 'vitjax-bf16', 'torch')"}
     assert len(out["vitjax"]["times_s"]) == 1 and "ratio" not in out["vitjax"]
+
+
+def _class_maps(gh, gw):
+    """Hand-made (gh, gw) maps for the controller comparison: nothing, a few cells of each line (one straddling
+    the region-of-interest boundary, so partial coverage counts), both signs, saturation both ways, ignored
+    patches, and random maps."""
+    y, w = CLASS_ID["yellow-lane"], CLASS_ID["white-lane"]
+    empty = np.zeros((gh, gw), np.int32)
+    few_yellow, few_white = empty.copy(), empty.copy()
+    boundary = int(5 / 8 * gh)  # the row the region of interest starts in (in part when 5/8 * gh is fractional)
+    few_yellow[boundary, 0], few_yellow[-1, 1] = y, y
+    few_white[boundary, -1], few_white[-2, -1] = w, w
+    full_white, full_yellow = np.full((gh, gw), w, np.int32), np.full((gh, gw), y, np.int32)
+    ignored_left = np.where(np.arange(gw) < gw // 2, -1, w).astype(np.int32)[None].repeat(gh, 0)
+    ignored_right = ignored_left[:, ::-1].copy()  # white on the left only: saturates right for obstacles
+    rng = np.random.default_rng(gh * 100 + gw)
+    random = [rng.integers(-1, len(CLASS_NAMES), (gh, gw)).astype(np.int32) for _ in range(3)]
+    return [empty, few_yellow, few_white, full_white, full_yellow, ignored_left, ignored_right, *random]
+
+
+@pytest.mark.parametrize("task", ["lane", "obstacles"])
+@pytest.mark.parametrize("grid", [(8, 8), (30, 30), (25, 25), (6, 10)])
+def test_the_torch_pipelines_numpy_controller_is_vitjax_steer(task, grid):
+    """nav.bench's PyTorch pipeline steers with numpy; it must give vitjax.controller.steer's omega."""
+    config = controller.ControllerConfig(task=task)
+    control = bench.numpy_controller(*grid, config)
+    omegas = []
+    for class_map in _class_maps(*grid):
+        _, out = controller.steer(jnp.asarray(class_map), jnp.float32(0.0), config)
+        omegas.append(control(class_map))
+        assert omegas[-1] == pytest.approx(float(out["omega"]), abs=1e-5), class_map
+    # The maps exercise both signs (lines on the right turn left, +omega) and saturation at +-omega_max.
+    assert omegas[0] == 0.0
+    assert min(omegas) == -config.omega_max and max(omegas) == config.omega_max
+    if task == "lane":
+        assert -config.omega_max < omegas[1] < 0 < omegas[2] < config.omega_max
+
+
+def test_numpy_controller_refuses_the_integrating_form():
+    with pytest.raises(ValueError, match="proportional"):
+        bench.numpy_controller(8, 8, controller.ControllerConfig(form="integrating"))
+
+
+def test_both_pipelines_use_the_project_constants():
+    """The PyTorch head is the authors' nn.Sequential over vitjax's head widths (Linear at vitjax's layer
+    names), and the benchmark's controller is the deployed lane controller."""
+    import torch
+
+    from convert.torch_reference import mlp_head
+
+    head = mlp_head(bench.HEAD_WIDTHS)
+    linear = [(name, m) for name, m in head.named_children() if isinstance(m, torch.nn.Linear)]
+    assert [name for name, _ in linear] == list(bench.HEAD.layer_names)
+    assert [(m.in_features, m.out_features) for _, m in linear] == list(zip(bench.HEAD_WIDTHS, bench.HEAD_WIDTHS[1:]))
+    assert bench.HEAD_WIDTHS == (384, 200, 100, len(CLASS_NAMES))
+    assert bench.CONTROL == controller.ControllerConfig(task="lane")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from convert import dino_names, dino_to_flax
-from vitjax import backbone_store, vit
+from vitjax import store, vit
 
 torch = pytest.importorskip("torch")
 
@@ -217,6 +217,6 @@ def test_round_trip_to_dino_names(state_dict):
 def test_store_refuses_params_of_the_wrong_shape(tmp_path):
     params = vit.init(__import__("jax").random.key(0), vit.ViTConfig(depth=1))
     params["blocks"]["0"]["mlp"]["fc1"]["bias"] = np.zeros(10, np.float32)
-    with pytest.raises(backbone_store.BackboneFormatError, match=r"mis-shaped 1 keys: blocks.0.mlp.fc1.bias \(10,\)"):
-        backbone_store.save(tmp_path / "x", params, vit.ViTConfig(depth=1), {})
+    with pytest.raises(store.CheckpointFormatError, match=r"mis-shaped 1 keys: blocks.0.mlp.fc1.bias \(10,\)"):
+        vit.save(tmp_path / "x", params, vit.ViTConfig(depth=1), {})
     assert not (tmp_path / "x").exists()

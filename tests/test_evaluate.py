@@ -290,6 +290,7 @@ def test_cli_writes_table_json_and_png(tmp_path):
     assert "Model" in r.stdout and "hsv (dt-core)" in r.stdout and "inner" in r.stdout
     data = json.loads(out_json.read_text())
     assert data["scene"] == "lane" and data["model"] == "hsv (dt-core)" and data["resolution"] == 160
+    assert data["command"].startswith("python -m nav.evaluate --baseline hsv") and data["max_seconds"] == 4.0
     (run,) = data["runs"]
     assert run["direction"] == "inner" and run["laps"][0]["lap"] == 1 and run["steps"] == 120
     image = cv2.imread(str(out_png))

@@ -9,24 +9,18 @@ from conftest import PARITY
 from vitjax import pos_embed
 
 torch = pytest.importorskip("torch")
-F = torch.nn.functional
-
-
-def torch_resize(values, grid, dtype):
-    """values (28, 28, D) -> torch's bicubic with DINO's scale factors, as numpy (gh, gw, D)."""
-    x = torch.from_numpy(values).to(dtype).permute(2, 0, 1)[None]
-    sf = pos_embed.dino_scale_factors(grid, values.shape[0])
-    return F.interpolate(x, scale_factor=sf, mode="bicubic")[0].permute(1, 2, 0).double().numpy()
+from convert.parity_report import pos_embed_diff, pos_embed_values, torch_resize  # noqa: E402  (needs torch)
 
 
 @pytest.mark.parametrize("grid", [(30, 30), (60, 60), (120, 120), (40, 30), (30, 40)])
 def test_matches_torch_float32(grid):
-    values = np.random.default_rng(0).standard_normal((28, 28, 64)).astype(np.float32)
+    values = pos_embed_values()  # what `python -m convert.parity_report` measures for the README
     ours = np.asarray(jax.jit(pos_embed.interpolate_grid, static_argnums=1)(jnp.asarray(values), grid))
     assert ours.shape == (*grid, 64)
     ref32 = torch_resize(values, grid, torch.float32)
     ref64 = torch_resize(values.astype(np.float64), grid, torch.float64)
     err32, err64 = np.abs(ours - ref32).max(), np.abs(ours - ref64).max()
+    assert pos_embed_diff(grid) == float(err32)
     PARITY[f"pos_embed {grid[0]}x{grid[1]} vs torch f32"] = float(err32)
     PARITY[f"pos_embed {grid[0]}x{grid[1]} vs torch f64"] = float(err64)
     assert err32 <= 3e-5

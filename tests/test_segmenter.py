@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import vitjax
-from vitjax import heads, preprocess, segmenter, vit
+from vitjax import heads, preprocess, segmenter, store, vit
 
 CFG = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("linear", 3))
 
@@ -49,15 +49,15 @@ def test_save_load_round_trip(params, tmp_path, monkeypatch):
 
 
 def test_refusals(params, tmp_path):
-    with pytest.raises(segmenter.ModelFormatError, match="holds no trained model"):
+    with pytest.raises(store.CheckpointFormatError, match="holds no trained model"):
         vitjax.load(tmp_path)
     segmenter.save(tmp_path / "m", params, CFG, ("a", "b", "c"), 32, {})
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta | {"format_version": 9}))
-    with pytest.raises(segmenter.ModelFormatError, match=r"unsupported format_version 9 \(this is v1\)"):
+    with pytest.raises(store.CheckpointFormatError, match=r"unsupported format_version 9 \(this is v1\)"):
         vitjax.load(tmp_path / "m")
     meta["head"]["num_classes"] = 5  # the stored params have 3
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(segmenter.ModelFormatError, match=r"does not match model.json: mis-shaped 2 keys: "
+    with pytest.raises(store.CheckpointFormatError, match=r"does not match model.json: mis-shaped 2 keys: "
                                                          r"head.0.bias \(3,\) \(expected \(5,\)\)"):
         vitjax.load(tmp_path / "m")

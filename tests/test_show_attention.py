@@ -7,7 +7,7 @@ import jax
 import pytest
 
 from nav import show_attention
-from vitjax import backbone_store, vit
+from vitjax import vit
 
 FRAME = Path(__file__).resolve().parents[1] / "nav" / "assets" / "duckietown_frame.jpg"
 
@@ -16,7 +16,7 @@ FRAME = Path(__file__).resolve().parents[1] / "nav" / "assets" / "duckietown_fra
 def backbone(tmp_path_factory):
     config = vit.ViTConfig(depth=1)
     out = tmp_path_factory.mktemp("bb") / "backbone"
-    return backbone_store.save(out, vit.init(jax.random.key(0), config), config, {"file": "random"})
+    return vit.save(out, vit.init(jax.random.key(0), config), config, {"file": "random"})
 
 
 def test_writes_attention_sheet(backbone, tmp_path, capsys):

@@ -5,6 +5,7 @@ They need the simulator venv (`bash sim/setup.sh`); without it they skip, saying
 """
 from __future__ import annotations
 
+import ast
 import math
 import os
 import signal
@@ -18,11 +19,12 @@ import pytest
 
 from sim import client as simclient
 from sim.client import INFO_KEYS, SimClient, SimError
+from vitjax.classes import CLASS_ID, CLASS_NAMES
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
                                reason="simulator venv missing: run `bash sim/setup.sh`")
 T = 0.585  # tile size, m
-BG, YELLOW, WHITE, BOT, SIGN, DUCK = range(6)
+BG, YELLOW, WHITE, BOT, SIGN, DUCK = (CLASS_ID[n] for n in CLASS_NAMES[:6])
 
 
 def project(meta, pose, point):
@@ -90,6 +92,18 @@ def show_only(sim, index):
 
 
 # ---- arguments and setup errors (no simulator needed) ------------------------------------------------
+
+
+def test_server_class_names_are_vitjax_class_names():
+    """The server (simulator venv: no vitjax) keeps its own copy of the classes; read it without importing the
+    file (its imports belong to the other venv) and require the project's names in the project's order."""
+    path = os.path.join(simclient.HERE, "labelpass.py")
+    with open(path) as fh:
+        tree = ast.parse(fh.read(), path)
+    values = [ast.literal_eval(node.value) for node in tree.body if isinstance(node, ast.Assign)
+              and any(isinstance(t, ast.Name) and t.id == "CLASSES" for t in node.targets)]
+    assert values == [list(CLASS_NAMES)]
+    assert simclient.CLASSES == list(CLASS_NAMES)
 def test_missing_venv_is_a_one_line_error(monkeypatch, tmp_path):
     monkeypatch.setenv("VITJAX_SIM_VENV", str(tmp_path / "nope"))
     with pytest.raises(SimError, match="bash sim/setup.sh") as e:

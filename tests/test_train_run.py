@@ -121,7 +121,9 @@ def test_evaluate_bf16_agreement(uninterrupted, data, tmp_path):
     report_path = tmp_path / "bf16.json"
     assert evaluate_cli.main(["--run", str(out), "--data", str(data), "--resolution", "32", "--workers", "1",
                               "--compute-dtype", "bfloat16", "--json", str(report_path)]) == 0
-    row = json.loads(report_path.read_text())["results"]["32"]
+    report = json.loads(report_path.read_text())
+    assert report["command"].startswith("python -m train.evaluate --run ") and "machine" in report
+    row = report["results"]["32"]
     bf16 = row["bfloat16"]
     assert bf16["patches"] == row["patches"] and 0.9 <= bf16["agreement_with_float32"] <= 1.0
 

@@ -203,9 +203,17 @@ def test_two_fake_devices_give_the_same_loss_as_one():
             abs(a - b) / abs(b) for a, b in zip(two["losses"], one["losses"]))
 
 
-def test_bench_steps_tiny_with_torch(capsys):
+def test_bench_steps_tiny_with_torch(capsys, tmp_path):
     from train import bench_steps
 
-    assert bench_steps.main(["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch"]) == 0
+    argv = ["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch", "--json", str(tmp_path / "s.json")]
+    assert bench_steps.main(argv) == 0
     out = capsys.readouterr().out
     assert "32x32: head step" in out and out.count("patches/s, ratio") == 2
+    report = json.loads((tmp_path / "s.json").read_text())
+    assert report["command"] == "python -m train.bench_steps " + " ".join(argv) and report["machine"]["cpus"] > 0
+    (row,) = report["rows"]
+    assert row["resolution"] == 32 and row["patches"] == 16
+    for p in row["phases"].values():
+        assert p["vitjax_patches_per_s"] == pytest.approx(16 / p["vitjax_s"])
+        assert p["ratio"] == pytest.approx(p["torch_s"] / p["vitjax_s"])

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from conftest import PARITY
 
-from convert import dino_to_flax
 from vitjax import vit
+from vitjax.execution import Execution
 
+# The README's parity table: the same sizes, depths and bounds as `python -m convert.parity_report`.
 SIZES = [(224, 224), (240, 240), (480, 480), (240, 320)]
 DEPTHS = [1, 3, 12]
 
@@ -39,7 +40,7 @@ def test_shapes_and_truncation():
     config = vit.ViTConfig(depth=2)
     params = vit.init(jax.random.key(1), config)
     images = jnp.zeros((2, 48, 64, 3))
-    tokens, attn = vit.apply(params, images, config, return_attention=True)
+    tokens, attn = vit.apply_with_attention(params, images, config)
     assert tokens.shape == (2, 1 + 6 * 8, 384)
     assert attn.shape == (2, 6, 49, 49)
     np.testing.assert_allclose(np.asarray(attn.sum(-1)), 1.0, atol=1e-5)
@@ -61,39 +62,38 @@ def test_config_is_validated():
 
 
 @pytest.fixture(scope="module")
-def converted(dino_pth, tmp_path_factory):
+def converted(reference, tmp_path_factory):
     """{depth: (params, config)} through the real converter and loader."""
-    out = {}
-    for depth in DEPTHS:
-        d = tmp_path_factory.mktemp(f"bb{depth}") / "backbone"
-        assert dino_to_flax.main(["--checkpoint", str(dino_pth), "--out", str(d), "--blocks", str(depth)]) == 0
-        out[depth] = vit.load(d)
-    return out
+    from convert import parity_report
+
+    return parity_report.converted_models(reference, tmp_path_factory.mktemp("bb"), DEPTHS)
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
 def _apply_with_attention(params, images, config):
-    return vit.apply(params, images, config, return_attention=True)
+    return vit.apply_with_attention(params, images, config)
 
 
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
 def test_parity_with_pytorch(size, reference, converted):
-    import torch
+    from convert import parity_report
 
     h, w = size
-    images = np.random.default_rng(h * 1000 + w).standard_normal((1, 3, h, w)).astype(np.float32)
+    images = parity_report.parity_images(h, w)
     for depth in DEPTHS:
-        with torch.no_grad():
-            ref_tokens, ref_attn = reference(torch.from_numpy(images), n_blocks=depth)
-        params, config = converted[depth]
-        tokens, attn = _apply_with_attention(params, jnp.asarray(images.transpose(0, 2, 3, 1)), config)
-        tok_err = float(np.abs(np.asarray(tokens) - ref_tokens.numpy()).max())
-        attn_err = float(np.abs(np.asarray(attn) - ref_attn.numpy()).max())
+        tok_err, attn_err = parity_report.max_abs_diff(reference, *converted[depth], images)  # shapes checked
         PARITY[f"vit depth {depth:2d} {h}x{w} tokens"] = tok_err
         PARITY[f"vit depth {depth:2d} {h}x{w} last attention"] = attn_err
-        assert tokens.shape == ref_tokens.shape and attn.shape == ref_attn.shape
         assert tok_err <= 1e-4, (depth, tok_err)
         assert attn_err <= 1e-5, (depth, attn_err)
+
+
+def test_parity_report_uses_the_tested_sizes_depths_and_bounds():
+    pytest.importorskip("torch")
+    from convert import parity_report
+
+    assert list(parity_report.SIZES) == SIZES and list(parity_report.DEPTHS) == DEPTHS
+    assert parity_report.BOUNDS["tokens"] == 1e-4 and parity_report.BOUNDS["attention"] == 1e-5
 
 
 def test_peaked_attention_is_as_exact_as_torch_float32():
@@ -134,13 +134,14 @@ def test_peaked_attention_is_as_exact_as_torch_float32():
 
 @pytest.mark.parametrize("size", [(480, 480), (240, 320)], ids=lambda s: f"{s[0]}x{s[1]}")
 def test_parity_without_attention_uses_chunked_path(size, reference, converted):
-    """Without return_attention every block takes the query-chunked path (N > 256: several blocks)."""
+    """Without attention probabilities every block takes the query-chunked path (N > 256: several blocks)."""
     import torch
 
     h, w = size
     images = np.random.default_rng(h * 1000 + w).standard_normal((1, 3, h, w)).astype(np.float32)
     params, config = converted[3]
-    assert config.attention_chunk is not None and 1 + (h // 8) * (w // 8) > config.attention_chunk
+    chunk = Execution().attention_chunk  # the default execution
+    assert chunk is not None and 1 + (h // 8) * (w // 8) > chunk
     with torch.no_grad():
         ref_tokens, _ = reference(torch.from_numpy(images), n_blocks=3)
     tokens = jax.jit(vit.apply, static_argnums=2)(params, jnp.asarray(images.transpose(0, 2, 3, 1)), config)
@@ -150,11 +151,12 @@ def test_parity_without_attention_uses_chunked_path(size, reference, converted):
 
 
 def test_cls_attention_row_equals_the_full_matrix_row():
-    config = vit.ViTConfig(depth=2, attention_chunk=16)  # 1 + 48 tokens: the chunked path runs
+    config = vit.ViTConfig(depth=2)
+    ex = Execution(attention_chunk=16)  # 1 + 48 tokens: the chunked path runs
     params = vit.init(jax.random.key(5), config)
     images = jax.random.normal(jax.random.key(6), (2, 48, 64, 3))
-    tokens_full, full = vit.apply(params, images, config, return_attention=True)
-    tokens_cls, row = vit.apply(params, images, config, return_attention="cls")
+    tokens_full, full = vit.apply_with_attention(params, images, config, rows="full", execution=ex)
+    tokens_cls, row = vit.apply_with_attention(params, images, config, rows="cls", execution=ex)
     assert row.shape == (2, 6, 49)
     np.testing.assert_allclose(np.asarray(row), np.asarray(full[:, :, 0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(tokens_cls), np.asarray(tokens_full), atol=1e-5)

@@ -1,17 +1,18 @@
 """The quality half of the paper's Table I: mIoU / mAcc / F1 of a trained run at several input resolutions.
 
     python -m train.evaluate --run runs/cpu --data data/duckietown_sim --resolution 240 480 960 [--split test]
+    python -m train.evaluate --run runs/cpu --data data/duckietown_sim --resolution 128 240 --compute-dtype bfloat16 \
+        --json results/bf16_agreement.json        # the README's bf16 agreement
 
 The same weights run at every resolution R (the position embedding is resized); each score is against the
 split's masks downscaled to (R/8, R/8) with nearest-neighbour, over all pooled patches. Prints a table and
-writes JSON (default RUN/evaluate_<split>.json). Bad input: one line on stderr, exit code 2.
+writes JSON (default RUN/evaluate_<split>.json) that starts with the run record (command, commit, machine, date:
+vitjax/run_record.py). Bad input: one line on stderr, exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -19,18 +20,17 @@ import numpy as np
 
 from train import loader as loader_lib
 from train import steps, voc_dataset
-from vitjax import backbone_store, metrics, segmenter
-
-EXIT_REFUSED = 2
+from vitjax import metrics, run_record, segmenter, store
+from vitjax.cli_exit import EXIT_REFUSED
 
 
 def evaluate(params, config, split, resolution: int, loader, place, batch_size: int = 1, eval_step=None,
-             keep: int = 0):
+             keep: int = 0, execution=None):
     """Scores over every patch of `split` at `resolution`: {"macc", "miou", "f1", "acc", "loss", "patches"}.
 
     With keep > 0 also returns the first `keep` (image, truth, prediction) triples (for predictions.png).
     """
-    eval_step = eval_step or steps.make_eval_step(config)
+    eval_step = eval_step or steps.make_eval_step(config, execution)
     c = config.head.num_classes
     cm, total, count, shown = np.zeros((c, c), np.int64), 0.0, 0, []
     for images, labels in loader.eval_batches(split, resolution, batch_size):
@@ -65,24 +65,22 @@ def main(argv=None) -> int:
                 f"{args.data}/class_names.txt {names} differs from the model's classes {list(model.class_names)}"
             )
         split = voc_dataset.load_split(args.data, args.split, len(names))
-    except (voc_dataset.DatasetError, segmenter.ModelFormatError, backbone_store.BackboneFormatError) as e:
+    except (voc_dataset.DatasetError, store.CheckpointFormatError) as e:
         print(f"evaluate: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     loader = loader_lib.Loader(args.workers)
     place = steps.Placement.create(1)
     eval_step = steps.make_eval_step(model.config)
     rows = {}
-    low = None
-    if args.compute_dtype:
-        low = dataclasses.replace(model.config, vit=dataclasses.replace(model.config.vit, compute_dtype=args.compute_dtype))
     try:
         for r in args.resolution:
-            if low is None:
+            if not args.compute_dtype:
                 rows[r] = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step)
                 continue
             rows[r], shown = evaluate(model.params, model.config, split, r, loader, place, eval_step=eval_step,
                                       keep=len(split))
-            low_scores, low_shown = evaluate(model.params, low, split, r, loader, place, keep=len(split))
+            low_scores, low_shown = evaluate(model.params, model.config, split, r, loader, place, keep=len(split),
+                                             execution=model.execution.replace(compute_dtype=args.compute_dtype))
             same = sum(int((a[2] == b[2]).sum()) for a, b in zip(shown, low_shown))  # (image, truth, pred)
             rows[r][args.compute_dtype] = low_scores | {"agreement_with_float32": same / low_scores["patches"]}
     finally:
@@ -98,7 +96,7 @@ def main(argv=None) -> int:
     out = args.json or args.run / f"evaluate_{args.split}.json"
     report = {"run": str(args.run), "data": str(args.data), "split": args.split, "train_resolution": model.resolution,
               "results": {str(r): s for r, s in rows.items()}}
-    Path(out).write_text(json.dumps(report, indent=2) + "\n")
+    run_record.write(out, report, "train.evaluate", argv)
     print(f"wrote {out}")
     return 0
 

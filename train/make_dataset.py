@@ -18,8 +18,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from train import labelme_import, voc_writer
-
-EXIT_REFUSED = 2
+from vitjax.cli_exit import EXIT_REFUSED
 
 
 def run_labelme(args) -> dict:

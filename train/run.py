@@ -30,9 +30,8 @@ from tqdm import tqdm
 
 from train import checkpoints, evaluate, plots, run_config, steps, voc_dataset
 from train import loader as loader_lib
-from vitjax import backbone_store, heads, segmenter, vit
-
-EXIT_REFUSED = 2
+from vitjax import heads, segmenter, store, vit
+from vitjax.cli_exit import EXIT_REFUSED
 
 
 def _truncate(params, config: vit.ViTConfig, blocks):
@@ -194,8 +193,7 @@ def main(argv=None) -> int:
     try:
         cfg = run_config.resolve(args)
         test = run(cfg, args.kill_at_step)
-    except (run_config.ConfigError, voc_dataset.DatasetError, backbone_store.BackboneFormatError,
-            segmenter.ModelFormatError) as e:
+    except (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError) as e:
         print(f"train.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     print(f"test ({test['patches']} patches at {test['resolution']}, best {test['phase']} epoch {test['epoch']}): "

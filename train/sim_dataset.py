@@ -17,11 +17,13 @@ from tqdm import tqdm
 
 from sim.client import SimClient
 from train import voc_writer
+from vitjax.classes import CLASS_ID
+from vitjax.resolution import resolution_error
 
 MAX_OFFSET_M = 0.08
 MAX_HEADING_RAD = 0.35
 OBJECT_CANDIDATES = 8  # on maps with objects: poses tried per frame, the one seeing most object pixels kept
-OBJECT_CLASSES = (3, 4, 5)  # duckiebot, sign, duck
+OBJECT_CLASSES = tuple(CLASS_ID[name] for name in ("duckiebot", "sign", "duck"))
 
 
 def frame_seed(seed: int, index: int) -> int:
@@ -60,8 +62,10 @@ def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True
 def generate(args) -> dict:
     if args.n < 1:
         raise ValueError(f"--n must be at least 1, got {args.n}")
-    if args.resolution < 48 or args.resolution % 8:
-        raise ValueError(f"--resolution must be a multiple of 8 and at least 48, got {args.resolution}")
+    if bad := resolution_error(args.resolution, "--resolution"):
+        raise ValueError(bad)
+    if args.resolution < 48:
+        raise ValueError(f"--resolution must be at least 48, got {args.resolution}")
     info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution,
             "max_offset_m": MAX_OFFSET_M, "max_heading_rad": MAX_HEADING_RAD, "object_candidates": OBJECT_CANDIDATES}
     samples = render_frames(args.maps, args.n, args.seed, args.resolution)

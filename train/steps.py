@@ -27,7 +27,9 @@ import numpy as np
 import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from vitjax import execution as execution_lib
 from vitjax import segmenter
+from vitjax.execution import DEFAULT, Execution
 
 PHASES = ("head", "finetune")
 LR = {"head": 1e-3, "finetune": 1e-4}
@@ -58,23 +60,26 @@ def nll(log_probs, labels):
     return -jnp.sum(jnp.where(valid, picked, 0.0)), jnp.sum(valid)
 
 
-def loss_fn(params, images, labels, config: segmenter.SegmenterConfig, freeze_backbone: bool):
+def loss_fn(params, images, labels, config: segmenter.SegmenterConfig, freeze_backbone: bool,
+            execution: Execution = DEFAULT):
     if freeze_backbone:
         params = {"backbone": jax.lax.stop_gradient(params["backbone"]), "head": params["head"]}
-    total, count = nll(segmenter.log_probs(params, images, config), labels)
+    total, count = nll(segmenter.log_probs(params, images, config, execution=execution), labels)
     return total / jnp.maximum(count, 1)
 
 
-def _train_step(state, images, labels, *, config, tx, freeze_backbone):
+def _train_step(state, images, labels, *, config, tx, freeze_backbone, execution):
     """images uint8 (B, R, R, 3), labels int32 (B, R/8, R/8) -> (new state, {"loss": scalar})."""
-    loss, grads = jax.value_and_grad(loss_fn)(state["params"], images, labels, config, freeze_backbone)
+    loss, grads = jax.value_and_grad(loss_fn)(state["params"], images, labels, config, freeze_backbone, execution)
     updates, opt = tx.update(grads, state["opt"], state["params"])
     return {"params": optax.apply_updates(state["params"], updates), "opt": opt}, {"loss": loss}
 
 
-def make_train_step(config: segmenter.SegmenterConfig, tx, phase: str):
-    """The jitted step; the state argument is donated (its buffers are reused for the new state)."""
-    step = functools.partial(_train_step, config=config, tx=tx, freeze_backbone=phase == "head")
+def make_train_step(config: segmenter.SegmenterConfig, tx, phase: str, execution: Execution | None = None):
+    """The jitted step; the state argument is donated (its buffers are reused for the new state).
+    `execution`: how the model runs while training (e.g. bf16 matmuls); default float32."""
+    step = functools.partial(_train_step, config=config, tx=tx, freeze_backbone=phase == "head",
+                             execution=execution_lib.resolve(execution))
     return jax.jit(step, donate_argnums=0)
 
 
@@ -82,9 +87,9 @@ def init_state(params, tx):
     return {"params": params, "opt": tx.init(params)}
 
 
-def _eval_step(params, images, labels, *, config):
+def _eval_step(params, images, labels, *, config, execution):
     """-> {"cm": (C, C) confusion counts, "nll": summed NLL, "count": labelled patches, "pred": (B, h, w)}."""
-    lp = segmenter.log_probs(params, images, config)  # (B, h, w, C)
+    lp = segmenter.log_probs(params, images, config, execution=execution)  # (B, h, w, C)
     total, count = nll(lp, labels)
     c = config.head.num_classes
     pred = jnp.argmax(lp, axis=-1)
@@ -94,8 +99,8 @@ def _eval_step(params, images, labels, *, config):
     return {"cm": cm, "nll": total, "count": count, "pred": pred.astype(jnp.int32)}
 
 
-def make_eval_step(config: segmenter.SegmenterConfig):
-    return jax.jit(functools.partial(_eval_step, config=config))
+def make_eval_step(config: segmenter.SegmenterConfig, execution: Execution | None = None):
+    return jax.jit(functools.partial(_eval_step, config=config, execution=execution_lib.resolve(execution)))
 
 
 @dataclasses.dataclass

@@ -16,7 +16,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-CLASS_NAMES = ("_background_", "yellow-lane", "white-lane", "duckiebot", "sign", "duck", "hand")
+from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.classes import CLASS_NAMES
+
+# The colour each class is painted with in the synthetic *images* (what the model must learn to read), not the
+# label colours: those are vitjax.classes.voc_colormap, as everywhere else.
 PALETTE = np.array(
     [[40, 40, 40], [230, 200, 20], [240, 240, 240], [200, 30, 30], [30, 30, 200], [250, 140, 0], [200, 150, 120]],
     np.uint8,
@@ -63,7 +67,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.size < 16 or min(args.train, args.val, args.test) < 1:
         print("synthetic_voc: error: --size must be >= 16 and every split needs >= 1 image", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     write(args.out, args.size, (("train", args.train), ("val", args.val), ("test", args.test)), args.seed)
     print(f"wrote {args.out}: {args.train}/{args.val}/{args.test} synthetic {args.size}x{args.size} images")
     return 0

@@ -21,11 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vitjax.classes import voc_colormap
+from vitjax.classes import BACKGROUND_NAME, IGNORE_COLOUR, IGNORE_NAME, voc_colormap
+from vitjax.resolution import check_resolution as _check_resolution
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-IGNORE_NAME = "__ignore__"
-BACKGROUND_NAME = "_background_"
 
 
 class DatasetError(ValueError):
@@ -79,7 +78,7 @@ def _read_label(path: Path) -> np.ndarray:
     return label.astype(np.int32)
 
 
-VOID_COLOUR = (224, 224, 192)
+VOID_COLOUR = IGNORE_COLOUR  # VOC's name for it
 
 
 def _read_label_png(path: Path, num_classes: int) -> np.ndarray:
@@ -142,6 +141,6 @@ def load_split(data_dir, split: str, num_classes: int | None = None) -> Split:
     return Split(split, tuple(images), tuple(labels), tuple(p.stem for p in paths))
 
 
-def check_resolution(resolution: int, patch: int = 8) -> None:
-    if resolution <= 0 or resolution % patch:
-        raise DatasetError(f"resolution must be a positive multiple of {patch}, got {resolution}")
+def check_resolution(resolution: int) -> None:
+    """The project's rule (vitjax.resolution), raised as a DatasetError like every other data problem."""
+    _check_resolution(resolution, error=DatasetError)

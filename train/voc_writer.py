@@ -21,10 +21,9 @@ import cv2
 import numpy as np
 
 from vitjax.atomic_dir import atomic_directory
-from vitjax.classes import CLASS_NAMES, IGNORE_ID, voc_colormap
+from vitjax.classes import CLASS_NAMES, IGNORE_COLOUR, IGNORE_ID, IGNORE_NAME, voc_colormap
 
 SPLITS = ("train", "val", "test")
-IGNORE_COLOUR = (224, 224, 192)  # VOC's "void" colour
 
 
 def colorize(label: np.ndarray) -> np.ndarray:
@@ -106,7 +105,7 @@ class _Writer:
 
     def finish(self) -> dict:
         total = max(int(self.counts.sum()), 1)
-        freq = {name: float(c) / total for name, c in zip((*CLASS_NAMES, "__ignore__"), self.counts)}
+        freq = {name: float(c) / total for name, c in zip((*CLASS_NAMES, IGNORE_NAME), self.counts)}
         self.info |= {"splits": {s: len(v) for s, v in self.written.items()}, "class_pixel_frequency": freq}
         (self.tmp / "dataset.json").write_text(json.dumps(self.info, indent=2) + "\n")
         sheet = contact_sheet(self.tmp, self.written)

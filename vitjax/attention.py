@@ -13,8 +13,8 @@ bit-for-bit those of DINO's `(q @ k^T) * scale`):
   and a nearly empty one); the last block is zero-padded queries whose rows are dropped. Keys are never
   padded, so no masking is needed. Its gradient is a hand-written flash-attention backward (`_chunked_bwd`):
   the forward keeps only the output and each row's log-sum-exp, the backward recomputes one block of
-  probabilities at a time: about 3x faster than autodiff through `jax.checkpoint`ed blocks (3,601 tokens,
-  gradient of one layer: 0.55-0.7 s instead of 2.0 s here).
+  probabilities at a time, instead of autodiff through `jax.checkpoint`ed blocks, which recomputes the whole
+  forward of every block and keeps more of it (tests/test_attention.py checks it against autodiff).
 """
 
 from __future__ import annotations
@@ -68,8 +68,8 @@ def _block_forward(qi, kh, vh, precision, dtype, return_probs=False):
     m = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
     e = jnp.exp(logits - m)
     s = jnp.sum(e, axis=-1, keepdims=True)
-    # Normalising after the matmul divides (C, Dh) values instead of (C, N): 18% faster per block at 3,601 tokens
-    # here; its rounding error is 1.1-1.3x that of softmax-then-matmul (mean vs float64, tests/test_attention.py).
+    # Normalising after the matmul divides (C, Dh) values instead of (C, N) (N >> Dh); its rounding error stays
+    # close to that of softmax-then-matmul (tests/test_attention.py bounds both against float64).
     out = matmul.einsum("bhqk,bhkd->bhqd", e, vh, precision=precision, dtype=dtype) / s
     if return_probs:
         return out, e / s
@@ -110,7 +110,7 @@ def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
         dk, dv = carry
         qi, doi, lsei, deltai = xs  # (B, H, C, Dh), (B, H, C, Dh), (B, H, C), (B, H, C)
         # Scores are formed key-major, (B, H, N, C): then dk and dv are plain matmuls and only dq contracts
-        # over the leading axis (16% faster than query-major here). The barriers keep XLA from recomputing
+        # over the leading axis (no transposed copies of the (N, C) blocks). The barriers keep XLA from recomputing
         # the exponentials inside each of the matmuls that read them.
         pt = jax.lax.optimization_barrier(jnp.exp(mm("bhkd,bhqd->bhkq", kh, qi) - lsei[:, :, None, :]))
         dpt = mm("bhkd,bhqd->bhkq", vh, doi)

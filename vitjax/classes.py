@@ -10,6 +10,8 @@ IGNORE_NAME = "__ignore__"
 IGNORE_ID = -1
 CLASS_NAMES = ("_background_", "yellow-lane", "white-lane", "duckiebot", "sign", "duck", "hand")
 CLASS_ID = {name: i for i, name in enumerate(CLASS_NAMES)}
+BACKGROUND_NAME = CLASS_NAMES[0]  # id 0; labelme2voc's class_names.txt always starts with it
+IGNORE_COLOUR = (224, 224, 192)  # RGB of IGNORE_ID in label PNGs: VOC's "void", voc_colormap()[255]
 
 
 def voc_colormap(n: int = 256) -> np.ndarray:

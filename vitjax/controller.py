@@ -75,17 +75,25 @@ def _coverage(n_cells: int, display: int, start: float, stop: float) -> np.ndarr
     return (np.clip(np.minimum(lo + size, stop) - np.maximum(lo, start), 0, None) / size).astype(np.float32)
 
 
-def navigation_masks(class_map, config: ControllerConfig):
-    """(gh, gw) int class map -> (left, right) weighted masks (gh, gw) float32.
+def region_coverage(gh: int, gw: int, config: ControllerConfig):
+    """numpy float32 (rows (gh, 1), left_cols (1, gw), right_cols (1, gw)) for a (gh, gw) patch grid.
 
-    The deployed agent worked on the class map upsampled to display x display pixels; a patch's entry is its
-    class weight times the fraction of its display pixels inside the region of interest (rows from
-    int(roi_start * display) down) and inside the half (columns < display/2 or >= display/2)."""
-    gh, gw = class_map.shape[-2:]
+    The deployed agent worked on the class map upsampled to display x display pixels; each factor is the
+    fraction of a patch's display pixels inside the region of interest (rows from int(roi_start * display)
+    down) and inside the half (columns < display/2 or >= display/2). numpy, so that a numpy controller (the
+    PyTorch pipeline of nav/bench.py) shares these maths with `navigation_masks`."""
     d = config.display
-    rows = _coverage(gh, d, int(config.roi_start * d), d)[:, None]  # (gh, 1)
-    left_cols = _coverage(gw, d, 0, d / 2)[None, :]  # (1, gw)
+    rows = _coverage(gh, d, int(config.roi_start * d), d)[:, None]
+    left_cols = _coverage(gw, d, 0, d / 2)[None, :]
     right_cols = _coverage(gw, d, d / 2, d)[None, :]
+    return rows, left_cols, right_cols
+
+
+def navigation_masks(class_map, config: ControllerConfig):
+    """(gh, gw) int class map -> (left, right) weighted masks (gh, gw) float32: a patch's entry is its class
+    weight times its `region_coverage` in the region of interest and the half."""
+    gh, gw = class_map.shape[-2:]
+    rows, left_cols, right_cols = region_coverage(gh, gw, config)
     ids = jnp.clip(class_map, 0, len(CLASS_NAMES) - 1)
     valid = class_map >= 0
     wl = jnp.where(valid, jnp.asarray(config.class_weights("left"), jnp.float32)[ids], 0.0)
@@ -106,7 +114,9 @@ def steer(class_map, phi, config: ControllerConfig):
         left_e = jnp.sum(left) * pixels_per_cell * config.cell_weight
         right_e = jnp.sum(right) * pixels_per_cell * config.cell_weight
         s = right_e - left_e
-        omega = jnp.sign(s) * jnp.minimum(jnp.abs(s), config.steer_max) / config.steer_max * config.omega_max
+        # One multiply by a host constant: a divide-then-multiply is reassociated differently by XLA depending
+        # on what it is fused with, so the fused per-frame step and a separate call could differ by an ulp.
+        omega = jnp.sign(s) * jnp.minimum(jnp.abs(s), config.steer_max) * (config.omega_max / config.steer_max)
         phi_next = jnp.asarray(phi, jnp.float32)
     else:
         left_e, right_e = jnp.sum(left), jnp.sum(right)

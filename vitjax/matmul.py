@@ -1,8 +1,9 @@
 """The one einsum every matmul of the model goes through: float32, or bfloat16 inputs with float32 results.
 
-On CPUs with AVX512-BF16/AMX a bf16 x bf16 -> f32 matmul is several times faster than f32 (measured here:
-(3601, 384) x (384, 1536) 74 ms in f32, 12 ms in bf16 with f32 output), while bf16 outputs would be slower and
-lose accuracy. Everything that is not a matmul (LayerNorm, softmax, GELU, residuals) stays float32.
+On CPUs with AVX512-BF16/AMX (and on GPU/TPU) a bf16 x bf16 -> f32 matmul runs on the matrix units, while bf16
+outputs would lose accuracy for nothing (the sums are float32 anyway); the benchmark in results/bench.json
+measures the whole pipeline both ways. Everything that is not a matmul (LayerNorm, softmax, GELU, residuals)
+stays float32.
 """
 
 from __future__ import annotations

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-IGNORE = -1
+from vitjax.classes import IGNORE_ID
+
+IGNORE = IGNORE_ID
 
 
 def confusion_matrix(y_true, y_pred, num_classes: int) -> np.ndarray:

@@ -8,7 +8,7 @@
         phi, out = nav.step(pilot, frame, phi)  # out["v"], out["omega"]: the wheel command
 
 `segment_and_steer(params, frame, phi, config)` is the pure function; everything static (resolution, task,
-class weights, gains, controller form, model architecture) is in the hashable `NavConfig`, so `step`
+class weights, gains, controller form, model architecture, execution) is in the hashable `NavConfig`, so `step`
 compiles once per camera shape and never leaves the device inside a frame. See vitjax/controller.py for the
 controller and its sign convention (positive omega turns left).
 """
@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from vitjax import controller, image_resize, preprocess, segmenter, vit
+from vitjax.execution import DEFAULT, Execution
+from vitjax.resolution import check_resolution
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,10 +30,10 @@ class NavConfig:
     model: segmenter.SegmenterConfig
     controller: controller.ControllerConfig
     resolution: int  # square network input R; the class map is (R/8, R/8)
+    execution: Execution = DEFAULT  # how the model runs (bf16, precision, attention blocking)
 
     def __post_init__(self):
-        if self.resolution <= 0 or self.resolution % self.model.vit.patch_size:
-            raise ValueError(f"resolution must be a positive multiple of 8, got {self.resolution}")
+        check_resolution(self.resolution, patch=self.model.vit.patch_size)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,18 +47,17 @@ class Pilot:
 
 def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None = None,
           compute_dtype: str | None = None, **controller_args) -> Pilot:
-    """A Pilot from a loaded model (vitjax.load); resolution defaults to the model's training resolution;
-    compute_dtype="bfloat16" runs the ViT's matmuls in bf16 with f32 accumulation (vitjax/matmul.py)."""
+    """A Pilot from a loaded model (vitjax.load), run with the model's `execution`; resolution defaults to the
+    model's training resolution; compute_dtype="bfloat16" runs the matmuls in bf16 with f32 accumulation
+    (vitjax/matmul.py), overriding the model's execution."""
     cfg = controller.ControllerConfig(task=task, **controller_args)
-    model_cfg = model.config
-    if compute_dtype is not None:
-        model_cfg = dataclasses.replace(model_cfg, vit=dataclasses.replace(model_cfg.vit, compute_dtype=compute_dtype))
-    config = NavConfig(model_cfg, cfg, int(resolution or model.resolution))
-    g = config.resolution // model_cfg.vit.patch_size
-    pos = vit.pos_embed_for(model.params["backbone"], (g, g), model_cfg.vit)
+    ex = model.execution if compute_dtype is None else model.execution.replace(compute_dtype=compute_dtype)
+    config = NavConfig(model.config, cfg, int(resolution or model.resolution), ex)
+    g = config.resolution // model.config.vit.patch_size
+    pos = vit.pos_embed_for(model.params["backbone"], (g, g), model.config.vit)
     params = model.params
-    if model_cfg.vit.compute_dtype is not None:  # the backbone's kernels cast once, not on every frame
-        params = {**params, "backbone": vit.cast_kernels(params["backbone"], model_cfg.vit.compute_dtype)}
+    if ex.compute_dtype is not None:  # the kernels cast once, not on every frame
+        params = {k: vit.cast_kernels(v, ex.compute_dtype) for k, v in params.items()}
     return Pilot({"model": params, "pos_embed": pos}, config)
 
 
@@ -73,7 +74,8 @@ def segment_and_steer(params, frame, phi, config: NavConfig):
     r = config.resolution
     resized = image_resize.resize_linear(frame, (r, r))  # (R, R, 3) uint8, as cv2 INTER_LINEAR
     images = preprocess.normalize_uint8(resized)[None]  # (1, R, R, 3)
-    class_map = segmenter.predict(params["model"], images, config.model, pos_embed=params["pos_embed"])[0]  # (R/8, R/8)
+    class_map = segmenter.predict(params["model"], images, config.model, execution=config.execution,
+                                  pos_embed=params["pos_embed"])[0]  # (R/8, R/8)
     phi_next, out = controller.steer(class_map, phi, config.controller)
     out["class_map"] = class_map
     return phi_next, out

@@ -1,124 +1,128 @@
-"""The trained segmentation model: backbone + head as one function of (params, images), and its bundle on disk.
+"""The trained segmentation model: backbone + head as one Flax module, its functional form, and its bundle on disk.
 
     params = {"backbone": <vit params>, "head": <heads params>}
-    log_probs(params, images, config) -> (B, H/8, W/8, C) per-patch log-probabilities
-    predict(params, images, config)   -> (B, H/8, W/8) int32 class ids
+    PatchSegmenter(config, execution).apply({"params": params}, images) -> (B, H/8, W/8, C) log-probabilities
+    log_probs(params, images, config)  the same, as a function
+    predict(params, images, config)    -> (B, H/8, W/8) int32 class ids
 
 `images` are (B, H, W, 3) RGB with H, W multiples of 8: uint8 (normalised here with the ImageNet mean/std) or
-float32 already normalised. A trained run exports its best model to RUN/model/:
+float32 already normalised. A trained run exports its best model to RUN/model/ (vitjax/store.py):
 
     RUN/model/params/     orbax (v1) checkpoint of the params dict above
     RUN/model/model.json  {"format": "vitjax.segmenter", "format_version": 1, "vit": {...}, "head": {...},
                            "class_names": [...], "resolution": R, "source": {...}}
 
     import vitjax
-    model = vitjax.load("runs/cpu")          # a run directory (or its model/ directory)
-    labels = model.predict(frames_uint8)      # (B, R/8, R/8), jitted
+    model = vitjax.load("runs/cpu")                              # a run directory (or its model/ directory)
+    labels = model.predict(frames_uint8)                          # (B, R/8, R/8), jitted
+    fast = vitjax.load("runs/cpu", compute_dtype="bfloat16")      # the same model, bf16 matmuls
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from vitjax import backbone_store, heads, json_record, preprocess, vit
-from vitjax.atomic_dir import atomic_directory
-
-FORMAT = "vitjax.segmenter"
-FORMAT_VERSION = 1
-
-
-class ModelFormatError(ValueError):
-    """A model directory that cannot be loaded; the message is one line."""
+from vitjax import execution as execution_lib
+from vitjax import heads, param_tree, preprocess, store, vit
+from vitjax.execution import DEFAULT, Execution
 
 
 @dataclasses.dataclass(frozen=True)
 class SegmenterConfig:
+    """Architecture of the whole model (what model.json records)."""
+
     vit: vit.ViTConfig
     head: heads.HeadConfig
 
 
-def log_probs(params, images, config: SegmenterConfig, *, pos_embed=None):
-    """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities. `pos_embed`: see vit.apply."""
-    if images.dtype == jnp.uint8:
-        images = preprocess.normalize_uint8(images)
-    feats = vit.patch_features(params["backbone"], images, config.vit, pos_embed=pos_embed)  # (B, H/8, W/8, 384)
-    return heads.apply(params["head"], feats, config.head)
+class PatchSegmenter(nn.Module):
+    """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities. `pos_embed`: see vit."""
+
+    config: SegmenterConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, images, *, pos_embed=None):
+        if images.dtype == jnp.uint8:
+            images = preprocess.normalize_uint8(images)
+        tokens = vit.VisionTransformer(self.config.vit, self.execution, name="backbone")(images, pos_embed=pos_embed)
+        feats = vit.tokens_to_grid(tokens, images.shape, self.config.vit)  # (B, H/8, W/8, 384)
+        return heads.PatchHead(self.config.head, self.execution, name="head")(feats)
 
 
-def predict(params, images, config: SegmenterConfig, *, pos_embed=None):
+def init(key: jax.Array, config: SegmenterConfig) -> dict:
+    """{"backbone": DINO's init, "head": torch.nn.Linear's} with independent keys."""
+    return {"backbone": vit.init(jax.random.fold_in(key, 0), config.vit),
+            "head": heads.init(jax.random.fold_in(key, 1), config.head)}
+
+
+def param_shapes(config: SegmenterConfig) -> dict:
+    return {"backbone": vit.param_shapes(config.vit), "head": heads.param_shapes(config.head)}
+
+
+def log_probs(params, images, config: SegmenterConfig, *, execution: Execution | None = None, pos_embed=None):
+    """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities."""
+    model = PatchSegmenter(config, execution_lib.resolve(execution))
+    return model.apply({"params": params}, images, pos_embed=pos_embed)
+
+
+def predict(params, images, config: SegmenterConfig, *, execution: Execution | None = None, pos_embed=None):
     """(B, H, W, 3) -> (B, H/8, W/8) int32 class ids."""
-    return jnp.argmax(log_probs(params, images, config, pos_embed=pos_embed), axis=-1).astype(jnp.int32)
+    lp = log_probs(params, images, config, execution=execution, pos_embed=pos_embed)
+    return jnp.argmax(lp, axis=-1).astype(jnp.int32)
 
 
 @dataclasses.dataclass
 class Segmenter:
-    """A loaded model: everything needed to run it."""
+    """A loaded model: everything needed to run it. `execution` is how it runs (not saved with it)."""
 
     params: dict
     config: SegmenterConfig
     class_names: tuple[str, ...]
     resolution: int  # the training resolution (the model runs at any multiple of 8)
     source: dict
+    execution: Execution = DEFAULT
 
     def predict(self, images):
-        return _predict_jit(self.params, jnp.asarray(images), self.config)
+        return _predict_jit(self.params, jnp.asarray(images), self.config, self.execution)
 
     def log_probs(self, images):
-        return _log_probs_jit(self.params, jnp.asarray(images), self.config)
+        return _log_probs_jit(self.params, jnp.asarray(images), self.config, self.execution)
+
+    def with_execution(self, execution: Execution | None = None, **changes) -> "Segmenter":
+        """The same model run another way: `model.with_execution(compute_dtype="bfloat16")`."""
+        ex = execution_lib.resolve(execution if execution is not None else self.execution).replace(**changes)
+        return dataclasses.replace(self, execution=ex)
 
 
-_predict_jit = jax.jit(predict, static_argnums=2)
-_log_probs_jit = jax.jit(log_probs, static_argnums=2)
-
-
-def _config_json(config: SegmenterConfig) -> dict:
-    return {"vit": dataclasses.asdict(config.vit), "head": dataclasses.asdict(config.head)}
+_predict_jit = jax.jit(lambda p, x, c, e: predict(p, x, c, execution=e), static_argnums=(2, 3))
+_log_probs_jit = jax.jit(lambda p, x, c, e: log_probs(p, x, c, execution=e), static_argnums=(2, 3))
 
 
 def save(out_dir, params, config: SegmenterConfig, class_names, resolution: int, source: dict) -> Path:
-    """Write RUN/model-style directory `out_dir` atomically (temporary sibling, then rename)."""
-    import orbax.checkpoint as ocp
-
-    host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
-    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **_config_json(config)}
-    meta |= {"class_names": list(class_names), "resolution": resolution, "source": source}
-    with atomic_directory(out_dir, overwrite=True) as tmp:
-        ocp.v1.save(tmp / "params", host)
-        (tmp / "model.json").write_text(json.dumps(meta, indent=2) + "\n")
-    return Path(out_dir).absolute()
+    """Write a RUN/model-style directory `out_dir` atomically, replacing an existing one whole."""
+    store.check_shapes(params, param_tree.flatten(param_shapes(config)), "params do not match the model config")
+    record = {"vit": dataclasses.asdict(config.vit), "head": dataclasses.asdict(config.head),
+              "class_names": list(class_names), "resolution": resolution, "source": source}
+    return store.save(out_dir, params, store.SEGMENTER, record, overwrite=True)
 
 
-def _read_meta(model_dir: Path) -> dict:
-    missing = f"{model_dir} holds no trained model (no model.json; has training finished?)"
-    return json_record.read(model_dir / "model.json", FORMAT, FORMAT_VERSION, ModelFormatError, missing)
+def load(run_dir, *, execution: Execution | None = None, **execution_fields) -> Segmenter:
+    """The model exported by `python -m train.run` to RUN/model (pass RUN or RUN/model). Needs no torch.
 
-
-def load(run_dir) -> Segmenter:
-    """The model exported by `python -m train.run` to RUN/model (pass RUN or RUN/model). Needs no torch."""
-    import orbax.checkpoint as ocp
-
+    How it runs: `execution=Execution(...)` or its fields directly, e.g. `load(run, compute_dtype="bfloat16")`."""
     run_dir = Path(run_dir)
     model_dir = run_dir / "model" if (run_dir / "model").is_dir() else run_dir
-    meta = _read_meta(model_dir)
+    meta = store.read_record(model_dir, store.SEGMENTER)
     try:
-        config = SegmenterConfig(vit.ViTConfig(**meta["vit"]), heads.HeadConfig(**meta["head"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ModelFormatError(f"{model_dir / 'model.json'} has an invalid config: {e}") from None
-    expected = vit.flatten({"backbone": vit.param_shapes(config.vit), "head": heads.param_shapes(config.head)})
-    try:
-        params = ocp.v1.load((model_dir / "params").absolute())  # numpy leaves; checked below, then put on the device
-    except Exception as e:  # orbax raises many types for a damaged checkpoint
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ModelFormatError(f"cannot read {model_dir / 'params'}: {first}") from None
-    found = {k: np.shape(v) for k, v in vit.flatten(params).items()} if isinstance(params, dict) else {}
-    report = backbone_store.mismatch_report(found, expected)
-    if report:
-        raise ModelFormatError(f"{model_dir / 'params'} does not match model.json: {report}")
-    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
-    return Segmenter(params, config, tuple(meta["class_names"]), int(meta["resolution"]), meta.get("source", {}))
+        config = SegmenterConfig(vit.ViTConfig.from_record(meta["vit"]), heads.HeadConfig.from_record(meta["head"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise store.CheckpointFormatError(f"{model_dir / 'model.json'} has an invalid config: {e}") from None
+    params = store.load_params(model_dir, store.SEGMENTER, param_tree.flatten(param_shapes(config)))
+    ex = execution_lib.resolve(execution).replace(**execution_fields)
+    return Segmenter(params, config, tuple(meta["class_names"]), int(meta["resolution"]), meta.get("source", {}), ex)

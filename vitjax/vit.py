@@ -1,7 +1,11 @@
-"""DINO ViT-S/8 as pure functions of (params, images).
+"""DINO ViT-S/8 as a Flax linen module, with DINO's parameter names, and the functional API around it.
 
-Params are a plain nested dict whose names mirror the DINO PyTorch state_dict, so that conversion is a rename
-and a transpose (see `convert/dino_names.py`):
+    model = vit.VisionTransformer(vit.ViTConfig(depth=3))         # architecture only
+    params = model.init(key, images)["params"]                     # or vit.init(key, config)
+    tokens = model.apply({"params": params}, images)               # (B, 1 + H/8 * W/8, 384)
+
+Parameter names mirror the DINO PyTorch state_dict, so conversion is a rename and a transpose
+(`convert/dino_names.py`):
 
     cls_token (1, 1, 384)            pos_embed (1, 785, 384)
     patch_embed.proj.kernel (8, 8, 3, 384)  (torch: weight (384, 3, 8, 8))
@@ -10,24 +14,35 @@ and a transpose (see `convert/dino_names.py`):
     blocks.<i>.mlp.fc1.{kernel (384, 1536), bias}    blocks.<i>.mlp.fc2.{kernel (1536, 384), bias}
     norm.{scale, bias}
 
-Dense kernels are (in, out) (torch Linear weights transposed); LayerNorm weights are called `scale`.
-Blocks are keyed by their index as a string, like the state_dict. A truncated backbone keeps `blocks[:depth]`
-and still applies the final `norm`.
+A truncated backbone keeps `blocks[:depth]` and still applies the final `norm`. How the module runs (matmul
+precision, attention blocking, bf16) is its second field, an `Execution`, never part of the architecture.
+Intermediates come back the Flax way, in the "intermediates" collection (`mutable=["intermediates"]`): every
+block sows its output tokens (`blocks/<i>/tokens`), and with `keep_attention="full"` / `"cls"` the last block
+sows its softmax attention (`blocks/<depth-1>/attn/attention`): all rows (B, heads, 1 + N, 1 + N), or only
+the CLS query's row (B, heads, 1 + N) with every block on the memory-efficient path.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
+import warnings
+from pathlib import Path
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vitjax import attention as attention_lib
-from vitjax import matmul
+from vitjax import execution as execution_lib
+from vitjax import matmul, param_tree, resolution, store
 from vitjax import pos_embed as pos_embed_lib
+from vitjax.execution import DEFAULT, Execution
+from vitjax.layers import Dense, LayerNorm, torch_uniform, trunc_normal_002
+
+# The dotted-name helpers, here too because every user of vit params needs them.
+flatten, unflatten, param_count = param_tree.flatten, param_tree.unflatten, param_tree.param_count
+KEEP_ATTENTION = (None, "full", "cls")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,28 +50,16 @@ class ViTConfig:
     """Architecture of a (possibly truncated) ViT-S/8. Frozen and hashable: a static argument to `jax.jit`."""
 
     depth: int = 12
-    patch_size: int = 8
+    patch_size: int = resolution.PATCH
     dim: int = 384
     num_heads: int = 6
     mlp_dim: int = 1536
     pos_grid: int = 28  # the pretraining grid: 224 / 8
     ln_eps: float = 1e-6
-    # Matmul precision: None = the backend's default (full f32 on CPU; TF32/bf16 passes on GPU/TPU).
-    # "highest" gives PyTorch-f32 parity on accelerators at some speed cost.
-    precision: str | None = None
-    # Most query rows per block of the memory-efficient attention (vitjax/attention.py; None: dense attention
-    # with autodiff). A sequence of up to this many tokens is one block; longer ones are split into equal
-    # blocks. 256 is the best or within 15% of it here at 901 and 3,601 tokens, forward and backward. The
-    # last block's attention probabilities, when requested, always come from the dense path.
-    attention_chunk: int | None = 256
-    # Matmul inputs in bfloat16 with float32 accumulation and outputs (vitjax/matmul.py); None = float32.
-    compute_dtype: str | None = None
 
     def __post_init__(self):
         if not 1 <= self.depth <= 12:
             raise ValueError(f"depth must be 1..12 for ViT-S/8, got {self.depth}")
-        if self.compute_dtype not in matmul.COMPUTE_DTYPES:
-            raise ValueError(f"compute_dtype must be one of {matmul.COMPUTE_DTYPES}, got {self.compute_dtype!r}")
         if self.dim % self.num_heads:
             raise ValueError(f"dim {self.dim} is not divisible by num_heads {self.num_heads}")
 
@@ -64,135 +67,11 @@ class ViTConfig:
     def head_dim(self) -> int:
         return self.dim // self.num_heads
 
-
-def param_shapes(config: ViTConfig) -> dict:
-    """The nested dict of parameter shapes for `config`: the single source of truth for names and shapes."""
-    d, m, p = config.dim, config.mlp_dim, config.patch_size
-
-    def dense(n_in, n_out):
-        return {"kernel": (n_in, n_out), "bias": (n_out,)}
-
-    def norm():
-        return {"scale": (d,), "bias": (d,)}
-
-    block = {
-        "norm1": norm(),
-        "attn": {"qkv": dense(d, 3 * d), "proj": dense(d, d)},
-        "norm2": norm(),
-        "mlp": {"fc1": dense(d, m), "fc2": dense(m, d)},
-    }
-    return {
-        "cls_token": (1, 1, d),
-        "pos_embed": (1, 1 + config.pos_grid**2, d),
-        "patch_embed": {"proj": {"kernel": (p, p, 3, d), "bias": (d,)}},
-        "blocks": {str(i): block for i in range(config.depth)},
-        "norm": norm(),
-    }
-
-
-def param_shapes_as_arrays(config: ViTConfig) -> dict:
-    """`param_shapes` as jax.ShapeDtypeStruct leaves: an abstract param tree (no memory)."""
-    return jax.tree.map(
-        lambda s: jax.ShapeDtypeStruct(s, jnp.float32), param_shapes(config), is_leaf=lambda x: isinstance(x, tuple)
-    )
-
-
-def param_count(params) -> int:
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def init(key: jax.Array, config: ViTConfig) -> dict:
-    """A random backbone with DINO's initialisation.
-
-    DINO applies trunc_normal_(std=0.02, a=-2, b=2) to cls_token, pos_embed and every Linear weight (the bounds
-    are absolute, i.e. +-100 std: effectively a plain normal), zero Linear biases, LayerNorm weight 1 / bias 0.
-    The patch-embedding Conv2d keeps PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias.
-    """
-    shapes = param_shapes(config)
-    flat = flatten(shapes)
-    keys = jax.random.split(key, len(flat))
-    fan_in = 3 * config.patch_size**2
-    bound = 1.0 / math.sqrt(fan_in)
-    out = {}
-    for k, (name, shape) in zip(keys, sorted(flat.items())):
-        if name.startswith("patch_embed."):
-            out[name] = jax.random.uniform(k, shape, jnp.float32, -bound, bound)
-        elif name.endswith(".scale"):
-            out[name] = jnp.ones(shape, jnp.float32)
-        elif name.endswith(".bias"):
-            out[name] = jnp.zeros(shape, jnp.float32)
-        else:  # cls_token, pos_embed, Linear kernels
-            out[name] = 0.02 * jax.random.truncated_normal(k, -2.0 / 0.02, 2.0 / 0.02, shape, jnp.float32)
-    return unflatten(out)
-
-
-def flatten(tree, prefix=""):
-    """{"a": {"b": x}} -> {"a.b": x}: the dotted names of the DINO state_dict."""
-    flat = {}
-    for k, v in tree.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            flat.update(flatten(v, name + "."))
-        else:
-            flat[name] = v
-    return flat
-
-
-def unflatten(flat):
-    """{"a.b": x} -> {"a": {"b": x}}."""
-    tree = {}
-    for name, v in flat.items():
-        *parents, leaf = name.split(".")
-        node = tree
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = v
-    return tree
-
-
-def _dense(p, x, config):
-    return matmul.einsum("...i,io->...o", x, p["kernel"], precision=config.precision, dtype=config.compute_dtype) + p["bias"]
-
-
-def _layer_norm(p, x, eps):
-    # Biased variance, like torch.nn.LayerNorm.
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    xc = x - mean
-    var = jnp.mean(xc * xc, axis=-1, keepdims=True)
-    return xc * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
-
-
-def _patch_embed(p, images, config):
-    """Conv2d(3, 384, kernel 8, stride 8) as a reshape and one matmul: (B, H, W, 3) -> (B, H/8, W/8, 384)."""
-    b, h, w, c = images.shape
-    s = config.patch_size
-    x = images.reshape(b, h // s, s, w // s, s, c).transpose(0, 1, 3, 2, 4, 5)  # (B, gh, gw, 8, 8, 3)
-    x = x.reshape(b, h // s, w // s, s * s * c)  # (B, gh, gw, 192), (ky, kx, c) order = kernel's HWI order
-    kernel = p["kernel"].reshape(s * s * c, config.dim)
-    return matmul.einsum("bhwk,kd->bhwd", x, kernel, precision=config.precision, dtype=config.compute_dtype) + p["bias"]
-
-
-def _block(p, x, config, return_attention):
-    """Pre-norm block: x + attn(norm1(x)), then x + mlp(norm2(x)). x: (B, N, 384)."""
-    b, n, d = x.shape
-    y = _layer_norm(p["norm1"], x, config.ln_eps)
-    qkv = _dense(p["attn"]["qkv"], y, config)  # (B, N, 1152), laid out as (3, heads, head_dim)
-    qkv = qkv.reshape(b, n, 3, config.num_heads, config.head_dim)
-    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
-    out, probs = attention_lib.multi_head_attention(
-        q, k, v, return_probs=return_attention is True, chunk=config.attention_chunk, precision=config.precision,
-        dtype=config.compute_dtype,
-    )
-    if return_attention == "cls":  # only the CLS query's row, recomputed: (B, heads, 1 + N), no (N, N) matrix
-        _, cls_probs = attention_lib.dense_attention(q[:, :1], k, v, return_probs=True, precision=config.precision,
-                                                     dtype=config.compute_dtype)
-        probs = cls_probs[:, :, 0]
-    x = x + _dense(p["attn"]["proj"], out.reshape(b, n, d), config)
-    y = _layer_norm(p["norm2"], x, config.ln_eps)
-    y = jax.nn.gelu(_dense(p["mlp"]["fc1"], y, config), approximate=False)  # exact (erf) GELU, like nn.GELU
-    x = x + _dense(p["mlp"]["fc2"], y, config)
-    return x, probs
+    @classmethod
+    def from_record(cls, fields: dict) -> "ViTConfig":
+        """From a saved record; execution fields that checkpoints written before the split still hold are
+        dropped (they never described the network). Unknown fields raise TypeError."""
+        return cls(**{k: v for k, v in fields.items() if k not in execution_lib.FIELDS})
 
 
 def check_image_shape(shape, config: ViTConfig):
@@ -204,6 +83,166 @@ def check_image_shape(shape, config: ViTConfig):
         raise ValueError(f"image height and width must be positive multiples of {s}, got {h}x{w}")
 
 
+class PatchProjection(nn.Module):
+    """Conv2d(3, 384, kernel 8, stride 8) as a reshape and one matmul: (B, H, W, 3) -> (B, H/8, W/8, 384).
+    Kernel HWIO (8, 8, 3, 384); torch's default Conv2d init, which DINO keeps."""
+
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, images):
+        c, s = self.config, self.config.patch_size
+        fan_in = 3 * s * s
+        kernel = self.param("kernel", torch_uniform(fan_in), (s, s, 3, c.dim))
+        bias = self.param("bias", torch_uniform(fan_in), (c.dim,))
+        b, h, w, ch = images.shape
+        x = images.reshape(b, h // s, s, w // s, s, ch).transpose(0, 1, 3, 2, 4, 5)  # (B, gh, gw, 8, 8, 3)
+        x = x.reshape(b, h // s, w // s, s * s * ch)  # (B, gh, gw, 192), (ky, kx, c) order = kernel's HWI order
+        ex = self.execution
+        return matmul.einsum("bhwk,kd->bhwd", x, kernel.reshape(s * s * ch, c.dim), precision=ex.precision,
+                             dtype=ex.compute_dtype) + bias
+
+
+class PatchEmbed(nn.Module):
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, images):
+        return PatchProjection(self.config, self.execution, name="proj")(images)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention (qkv, proj); the score matrix is formed in vitjax/attention.py."""
+
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, x, keep_attention: str | None = None):
+        c, ex = self.config, self.execution
+        b, n, d = x.shape
+        qkv = Dense(3 * d, ex, name="qkv")(x)  # (B, N, 1152), laid out as (3, heads, head_dim)
+        qkv = qkv.reshape(b, n, 3, c.num_heads, c.head_dim)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
+        out, probs = attention_lib.multi_head_attention(
+            q, k, v, return_probs=keep_attention == "full", chunk=ex.attention_chunk, precision=ex.precision,
+            dtype=ex.compute_dtype,
+        )
+        if keep_attention == "cls":  # only the CLS query's row, recomputed: (B, heads, 1 + N), no (N, N) matrix
+            _, cls_probs = attention_lib.dense_attention(q[:, :1], k, v, return_probs=True, precision=ex.precision,
+                                                         dtype=ex.compute_dtype)
+            probs = cls_probs[:, :, 0]
+        if probs is not None:
+            self.sow("intermediates", "attention", probs)
+        return Dense(d, ex, name="proj")(out.reshape(b, n, d))
+
+
+class Mlp(nn.Module):
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, x):
+        y = Dense(self.config.mlp_dim, self.execution, name="fc1")(x)
+        y = jax.nn.gelu(y, approximate=False)  # exact (erf) GELU, like nn.GELU
+        return Dense(self.config.dim, self.execution, name="fc2")(y)
+
+
+class Block(nn.Module):
+    """Pre-norm block: x + attn(norm1(x)), then x + mlp(norm2(x)). x: (B, N, 384)."""
+
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, x, keep_attention: str | None = None):
+        c, ex = self.config, self.execution
+        x = x + Attention(c, ex, name="attn")(LayerNorm(c.ln_eps, name="norm1")(x), keep_attention)
+        x = x + Mlp(c, ex, name="mlp")(LayerNorm(c.ln_eps, name="norm2")(x))
+        self.sow("intermediates", "tokens", x)
+        return x
+
+
+class Blocks(nn.Module):
+    """The first `depth` blocks, named "0", "1", ... like the state_dict's `blocks.<i>`."""
+
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, x, keep_attention: str | None = None):
+        last = self.config.depth - 1
+        for i in range(self.config.depth):
+            x = Block(self.config, self.execution, name=str(i))(x, keep_attention if i == last else None)
+        return x
+
+
+class VisionTransformer(nn.Module):
+    """Tokens after the final norm, (B, 1 + H/8 * W/8, 384); CLS first, then patches in row-major order.
+
+    `images`: float32 (B, H, W, 3), already normalised with the ImageNet mean/std; H, W multiples of 8.
+    `pos_embed`: the embedding already resized to this grid (`pos_embed_for`), instead of interpolating the
+    `pos_embed` parameter on every call. `keep_attention`: see the module docstring.
+    """
+
+    config: ViTConfig
+    execution: Execution = DEFAULT
+
+    @nn.compact
+    def __call__(self, images, *, pos_embed=None, keep_attention: str | None = None):
+        c = self.config
+        if keep_attention not in KEEP_ATTENTION:
+            raise ValueError(f"keep_attention must be one of {KEEP_ATTENTION}, got {keep_attention!r}")
+        check_image_shape(images.shape, c)
+        cls_token = self.param("cls_token", trunc_normal_002, (1, 1, c.dim))
+        pos_param = self.param("pos_embed", trunc_normal_002, (1, 1 + c.pos_grid**2, c.dim))
+        b, h, w, _ = images.shape
+        gh, gw = h // c.patch_size, w // c.patch_size
+        x = PatchEmbed(c, self.execution, name="patch_embed")(images).reshape(b, gh * gw, c.dim)
+        x = jnp.concatenate([jnp.broadcast_to(cls_token, (b, 1, c.dim)), x], axis=1)  # (B, 1 + N, 384)
+        if pos_embed is None:
+            pos_embed = pos_embed_lib.resize_pos_embed(pos_param, (gh, gw), c.pos_grid)
+        if pos_embed.shape != (1, 1 + gh * gw, c.dim):
+            raise ValueError(f"pos_embed has shape {tuple(pos_embed.shape)}, a {gh}x{gw} grid needs "
+                             f"{(1, 1 + gh * gw, c.dim)}")
+        x = Blocks(c, self.execution, name="blocks")(x + pos_embed, keep_attention)
+        return LayerNorm(c.ln_eps, name="norm")(x)
+
+
+def _example_images(config: ViTConfig):
+    """The smallest input (one patch): what `init` traces; parameter shapes do not depend on the input size."""
+    return jnp.zeros((1, config.patch_size, config.patch_size, 3), jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def init(key: jax.Array, config: ViTConfig) -> dict:
+    """A random backbone with DINO's initialisation (`VisionTransformer.init`'s params).
+
+    DINO applies trunc_normal_(std=0.02, a=-2, b=2) to cls_token, pos_embed and every Linear weight (the bounds
+    are absolute, i.e. +-100 std: effectively a plain normal), zero Linear biases, LayerNorm weight 1 / bias 0.
+    The patch-embedding Conv2d keeps PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias.
+    """
+    return VisionTransformer(config).init(key, _example_images(config))["params"]
+
+
+def param_shapes_as_arrays(config: ViTConfig) -> dict:
+    """The module's parameters as jax.ShapeDtypeStruct leaves: an abstract param tree (no memory)."""
+    return jax.eval_shape(lambda k: VisionTransformer(config).init(k, _example_images(config))["params"],
+                          jax.random.key(0))
+
+
+@functools.lru_cache(maxsize=32)
+def _flat_shapes(config: ViTConfig) -> tuple:
+    return tuple(param_tree.shapes(param_shapes_as_arrays(config)).items())
+
+
+def param_shapes(config: ViTConfig) -> dict:
+    """The nested dict of parameter shapes for `config`, read off the module (the one source of names)."""
+    return param_tree.unflatten(dict(_flat_shapes(config)))
+
+
 def pos_embed_for(params, grid: tuple[int, int], config: ViTConfig):
     """The position embedding interpolated to a (gh, gw) patch grid, (1, 1 + gh*gw, 384): what `apply` computes
     on every call unless it is given this (a robot loop at a fixed resolution computes it once)."""
@@ -212,52 +251,76 @@ def pos_embed_for(params, grid: tuple[int, int], config: ViTConfig):
 
 def cast_kernels(params, dtype):
     """params with every matmul kernel stored in `dtype` (biases, norms, embeddings stay float32): with
-    compute_dtype="bfloat16" the per-call kernel casts then vanish (3% of a ViT-1 frame at 240 here)."""
+    compute_dtype="bfloat16" the per-call kernel casts then vanish."""
     return {k: cast_kernels(v, dtype) if isinstance(v, dict) else (v.astype(dtype) if k == "kernel" else v)
             for k, v in params.items()}
 
 
-def apply(params, images, config: ViTConfig, *, return_attention: bool | str = False, pos_embed=None):
-    """Tokens after the final norm, (B, 1 + H/8 * W/8, 384); CLS first, then patches in row-major order.
+def apply(params, images, config: ViTConfig, *, execution: Execution | None = None, pos_embed=None,
+          return_attention: bool | str = False):
+    """Tokens after the final norm, (B, 1 + H/8 * W/8, 384): `VisionTransformer(config, execution).apply`.
 
-    `images`: float32 (B, H, W, 3), already normalised with the ImageNet mean/std; H, W multiples of 8.
-    With `return_attention=True` returns `(tokens, attn)`, attn the last block's softmax attention
-    (B, heads, 1 + N, 1 + N); attention probabilities are not kept for any other block. With
-    `return_attention="cls"` attn is only the CLS token's row (B, heads, 1 + N), all that attention maps need,
-    and every block keeps the memory-efficient path (960x960 fits in < 2 GB). `pos_embed`: the embedding
-    already resized to this grid (`pos_embed_for`), instead of interpolating params["pos_embed"] again.
+    `return_attention` is deprecated: use `apply_with_attention` (True -> rows="full", "cls" -> rows="cls").
     """
-    check_image_shape(images.shape, config)
-    b, h, w, _ = images.shape
-    gh, gw = h // config.patch_size, w // config.patch_size
-    x = _patch_embed(params["patch_embed"]["proj"], images, config).reshape(b, gh * gw, config.dim)
-    cls = jnp.broadcast_to(params["cls_token"], (b, 1, config.dim))
-    x = jnp.concatenate([cls, x], axis=1)  # (B, 1 + N, 384)
-    if pos_embed is None:
-        pos_embed = pos_embed_for(params, (gh, gw), config)
-    if pos_embed.shape != (1, 1 + gh * gw, config.dim):
-        raise ValueError(f"pos_embed has shape {tuple(pos_embed.shape)}, a {gh}x{gw} grid needs "
-                         f"{(1, 1 + gh * gw, config.dim)}")
-    x = x + pos_embed
-    attn = None
-    for i in range(config.depth):
-        last = i == config.depth - 1
-        x, probs = _block(params["blocks"][str(i)], x, config, return_attention if last else False)
-        if probs is not None:
-            attn = probs
-    x = _layer_norm(params["norm"], x, config.ln_eps)
-    return (x, attn) if return_attention else x
+    if return_attention:
+        warnings.warn("vit.apply(return_attention=...) is deprecated; use vit.apply_with_attention",
+                      DeprecationWarning, stacklevel=2)
+        rows = "cls" if return_attention == "cls" else "full"
+        return apply_with_attention(params, images, config, rows=rows, execution=execution, pos_embed=pos_embed)
+    model = VisionTransformer(config, execution_lib.resolve(execution))
+    return model.apply({"params": params}, images, pos_embed=pos_embed)
 
 
-def patch_features(params, images, config: ViTConfig, *, pos_embed=None):
+def apply_with_attention(params, images, config: ViTConfig, *, rows: str = "full", execution: Execution | None = None,
+                         pos_embed=None):
+    """(tokens, attn): the last block's softmax attention, read from the sown intermediates.
+
+    rows="full": attn (B, heads, 1 + N, 1 + N) (the last block takes the dense path); rows="cls": only the CLS
+    query's row (B, heads, 1 + N), every block memory-efficient (what attention maps need; 960x960 fits)."""
+    if rows not in ("full", "cls"):
+        raise ValueError(f"rows must be 'full' or 'cls', got {rows!r}")
+    model = VisionTransformer(config, execution_lib.resolve(execution))
+    tokens, state = model.apply({"params": params}, images, pos_embed=pos_embed, keep_attention=rows,
+                                mutable=["intermediates"])
+    (attn,) = state["intermediates"]["blocks"][str(config.depth - 1)]["attn"]["attention"]
+    return tokens, attn
+
+
+def patch_features(params, images, config: ViTConfig, *, execution: Execution | None = None, pos_embed=None):
     """Patch tokens on their grid, CLS dropped: (B, H/8, W/8, 384)."""
-    tokens = apply(params, images, config, pos_embed=pos_embed)
-    b, h, w, _ = images.shape
+    tokens = apply(params, images, config, execution=execution, pos_embed=pos_embed)
+    return tokens_to_grid(tokens, images.shape, config)
+
+
+def tokens_to_grid(tokens, image_shape, config: ViTConfig):
+    """(B, 1 + N, 384) tokens of (B, H, W, 3) images -> patch tokens (B, H/8, W/8, 384), CLS dropped."""
+    b, h, w = image_shape[:3]
     return tokens[:, 1:].reshape(b, h // config.patch_size, w // config.patch_size, config.dim)
 
 
-def load(path):
-    """(params, config) from a directory written by `python -m convert.dino_to_flax`. Needs no torch."""
-    from vitjax import backbone_store  # local import: backbone_store imports this module
+def save(out_dir, params: dict, config: ViTConfig, source: dict, *, overwrite: bool = False) -> Path:
+    """A backbone directory (vitjax/store.py, DIR/meta.json): params checked against `config`, then written."""
+    store.check_shapes(params, param_tree.flatten(param_shapes(config)),
+                       f"params do not match ViT-S/8 depth {config.depth}")
+    record = {"config": dataclasses.asdict(config), "depth": config.depth, "param_count": param_count(params),
+              "source": source}
+    return store.save(out_dir, params, store.BACKBONE, record, overwrite=overwrite)
 
-    return backbone_store.load(path)
+
+def config_from_record(record: dict) -> ViTConfig:
+    fields = {f.name for f in dataclasses.fields(ViTConfig)} | set(execution_lib.FIELDS)
+    cfg = record.get("config")
+    if not isinstance(cfg, dict) or cfg.keys() - fields:
+        extra = sorted(cfg.keys() - fields) if isinstance(cfg, dict) else cfg
+        raise store.CheckpointFormatError(f"meta.json config has unknown fields: {extra}")
+    try:
+        return ViTConfig.from_record(cfg)
+    except (TypeError, ValueError) as e:
+        raise store.CheckpointFormatError(f"meta.json config is invalid: {e}") from None
+
+
+def load(path) -> tuple[dict, ViTConfig]:
+    """(params, config) from a directory written by `python -m convert.dino_to_flax` (or `save`). No torch."""
+    config = config_from_record(store.read_record(path, store.BACKBONE))
+    params = store.load_params(path, store.BACKBONE, param_tree.flatten(param_shapes(config)))
+    return params, config

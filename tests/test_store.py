@@ -1,4 +1,4 @@
-"""vitjax.vit.load: strict, torch-free reading of what the converter writes."""
+"""vitjax/store.py through vit.save / vit.load: strict, torch-free reading of what the converter writes."""
 
 import json
 import subprocess
@@ -8,14 +8,14 @@ import jax
 import numpy as np
 import pytest
 
-from vitjax import backbone_store, vit
+from vitjax import store, vit
 
 
 @pytest.fixture()
 def saved(tmp_path):
     config = vit.ViTConfig(depth=2)
     params = vit.init(jax.random.key(3), config)
-    out = backbone_store.save(tmp_path / "bb", params, config, {"file": "x.pth"})
+    out = vit.save(tmp_path / "bb", params, config, {"file": "x.pth"})
     return out, params, config
 
 
@@ -45,7 +45,7 @@ def test_loads_without_torch(saved):
 
 def test_missing_meta(tmp_path):
     (tmp_path / "d").mkdir()
-    with pytest.raises(backbone_store.BackboneFormatError, match="meta.json is missing"):
+    with pytest.raises(store.CheckpointFormatError, match="meta.json is missing"):
         vit.load(tmp_path / "d")
 
 
@@ -58,7 +58,7 @@ def test_config_in_meta_that_the_params_do_not_match(saved, field, value, messag
     meta = json.loads((out / "meta.json").read_text())
     meta["config"][field] = value
     (out / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(backbone_store.BackboneFormatError, match=message):
+    with pytest.raises(store.CheckpointFormatError, match=message):
         vit.load(out)
 
 
@@ -67,7 +67,7 @@ def test_damaged_params_checkpoint(saved):
     for f in (out / "params").rglob("*"):
         if f.is_file() and "manifest" in f.name:
             f.write_bytes(b"garbage")
-    with pytest.raises(backbone_store.BackboneFormatError, match="cannot read"):
+    with pytest.raises(store.CheckpointFormatError, match="cannot read"):
         vit.load(out)
 
 

@@ -1,0 +1,144 @@
+"""Published numbers: the README's tables are the rendering of results/*.json, and each file says where it came from."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from results import render
+from vitjax import run_record
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+FILES = sorted(RESULTS.rglob("*.json"))
+
+
+def test_readme_equals_its_rendering_from_results():
+    text = (ROOT / "README.md").read_text()
+    name = render.first_difference(text)
+    assert name is None, f"README block '{name}' differs from results/: run python -m results.render"
+    assert render.render(text) == text
+
+
+def test_check_command_passes_from_the_repo_root():
+    proc = subprocess.run([sys.executable, "-m", "results.render", "--check"], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+def _copy_results(tmp_path):
+    copy = tmp_path / "results"
+    shutil.copytree(RESULTS, copy, ignore=shutil.ignore_patterns("*.py", "__pycache__"))
+    return copy
+
+
+def test_check_fails_on_an_edited_result_and_render_repairs_the_readme(tmp_path):
+    copy = _copy_results(tmp_path)
+    bench = json.loads((copy / "bench.json").read_text())
+    bench["rows"][0]["vitjax"]["images_per_s"] = 99.4
+    (copy / "bench.json").write_text(json.dumps(bench))
+    readme = tmp_path / "README.md"
+    shutil.copy(ROOT / "README.md", readme)
+    check = [sys.executable, "-m", "results.render", "--check", "--readme", str(readme), "--results", str(copy)]
+    proc = subprocess.run(check, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and "block 'bench' differs" in proc.stderr, proc.stderr
+    assert render.main(["--readme", str(readme), "--results", str(copy)]) == 0  # re-render the copy
+    assert "| 99.4 |" in readme.read_text()
+    assert subprocess.run(check, cwd=ROOT, capture_output=True).returncode == 0
+    assert render.first_difference((ROOT / "README.md").read_text(), copy) == "bench"
+
+
+def test_a_closed_loop_file_the_table_does_not_show_is_an_error(tmp_path, capsys):
+    copy = _copy_results(tmp_path)
+    shutil.copy(copy / "closed_loop" / "lane_vit3_240.json", copy / "closed_loop" / "lane_vit12_240.json")
+    assert render.main(["--check", "--results", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "lane_vit12_240.json is not in the README's closed-loop table" in err
+
+
+def test_blocks_must_match_the_renderers():
+    with pytest.raises(render.ResultsError, match="lacks the block <!-- results:parity -->"):
+        render.render("no blocks here\n")
+    text = (ROOT / "README.md").read_text() + "<!-- results:nope -->\n<!-- /results:nope -->\n"
+    with pytest.raises(render.ResultsError, match="results:nope --> has no renderer"):
+        render.render(text)
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(RESULTS)))
+def test_every_result_says_where_it_came_from(path):
+    rec = json.loads(path.read_text())
+    for key in ("command", "commit", "machine", "date"):
+        assert key in rec, f"{path.name} has no {key!r}"
+    assert isinstance(rec["machine"], dict) and rec["machine"].get("cpu_model")
+    if path.name == "paper.json":  # the paper's numbers: no command of ours
+        assert "CRV 2022" in rec["provenance"]
+        return
+    assert re.fullmatch(r"[0-9a-f]{40}", rec["commit"]), rec["commit"]
+    module = re.fullmatch(r"python -m ([\w.]+)( .*)?", rec["command"]).group(1)
+    assert (ROOT / (module.replace(".", "/") + ".py")).is_file(), module
+    if "provenance" in rec:  # transcribed: the commit it came from must exist in this repository's history
+        assert rec["provenance"].startswith("transcribed from README at commit " + rec["commit"][:7])
+        proc = subprocess.run(["git", "cat-file", "-e", rec["commit"]], cwd=ROOT, capture_output=True)
+        if proc.returncode != 128:  # 128: not a git checkout (an unpacked sdist)
+            assert proc.returncode == 0, f"{rec['commit']} is not a commit of this repository"
+
+
+def test_parity_results_are_within_their_bounds():
+    rep = json.loads((RESULTS / "parity.json").read_text())
+    assert "provenance" not in rep  # measured, not transcribed
+    b = rep["bounds"]
+    assert all(r["tokens"] <= b["tokens"] and r["attention"] <= b["attention"] for r in rep["vit"])
+    assert all(g["vs_torch_float32"] <= b["pos_embed"] for g in rep["pos_embed"])
+
+
+def test_machine_record_has_the_fields():
+    m = run_record.machine()
+    assert set(m) >= {"cpu_model", "cpus", "ram_gb", "isa", "gpus", "platform", "python", "jax", "jaxlib"}
+    assert m["cpus"] == os.cpu_count() and m["ram_gb"] > 0 and isinstance(m["gpus"], list)
+    import jax
+
+    assert m["jax"] == jax.__version__ and m["python"] == ".".join(map(str, sys.version_info[:3]))
+    if Path("/proc/cpuinfo").is_file():
+        assert m["cpu_model"] and isinstance(m["isa"], list)
+
+
+def test_record_and_write(tmp_path):
+    rec = run_record.record("nav.bench", ["--reps", "2", "--json", "a b.json"])
+    assert rec["command"] == "python -m nav.bench --reps 2 --json 'a b.json'"
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    assert rec["commit"] == (head.stdout.strip() if head.returncode == 0 else None)
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", rec["date"])
+    out = run_record.write(tmp_path / "r.json", {"rows": [1], "command": "overridden"}, "x.y", ["--z"])
+    assert json.loads((tmp_path / "r.json").read_text()) == out
+    assert list(out)[:5] == list(run_record.RECORD_KEYS) and out["command"] == "python -m x.y --z"
+
+
+def test_run_record_needs_neither_torch_nor_a_jax_backend():
+    code = ("import sys; import vitjax.run_record as r; r.record('m', []); "
+            "assert 'torch' not in sys.modules; "
+            "from jax._src import xla_bridge; assert not xla_bridge.backends_are_initialized(), 'jax backend started'")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_parity_report_cli_writes_what_the_renderer_reads(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from convert import parity_report
+
+    monkeypatch.setattr(parity_report, "SIZES", ((32, 48),))
+    monkeypatch.setattr(parity_report, "DEPTHS", (1, 2))
+    monkeypatch.setattr(parity_report, "POS_GRIDS", ((30, 30), (40, 30)))
+    copy = _copy_results(tmp_path)
+    assert parity_report.main(["--json", str(copy / "parity.json")]) == 0
+    rep = json.loads((copy / "parity.json").read_text())
+    assert rep["command"] == f"python -m convert.parity_report --json {copy / 'parity.json'}"
+    assert [(r["depth"], r["size"]) for r in rep["vit"]] == [(1, [32, 48]), (2, [32, 48])]
+    assert all(0 < r["tokens"] <= 1e-4 and 0 < r["attention"] <= 1e-5 for r in rep["vit"])
+    table = render.parity(copy)
+    assert "| depth | 32x48 tokens / attn |" in table and "\n| 2  | " in table and "for 30x30..40x30 grids" in table

@@ -1,0 +1,7 @@
+"""The exit status of every project CLI that refuses its input (one line on stderr, nothing written).
+
+2 is argparse's own status for a bad flag, so a malformed command line and a well-formed one with a bad value
+(an unknown map, a resolution that is not a multiple of 8, a missing checkpoint) read the same to a script.
+"""
+
+EXIT_REFUSED = 2

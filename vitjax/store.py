@@ -1,0 +1,95 @@
+"""The one checkpoint store: a directory holding an orbax checkpoint of a param tree and a strict JSON record.
+
+    DIR/params/          orbax (v1) pytree checkpoint of the nested param dict (float32 numpy arrays)
+    DIR/<record file>    {"format": ..., "format_version": ..., <what the format's owner writes>}
+
+Two formats use it: a converted backbone (`vitjax.vit.save` / `vit.load`: DIR/meta.json) and a trained
+segmenter (`vitjax.segmenter.save` / `vitjax.load`: RUN/model/model.json). Reading is strict (the record's
+format and version, every expected key with its exact shape, nothing extra) and every failure is one
+`CheckpointFormatError` with a one-line message. Writing is atomic: a temporary sibling directory renamed into
+place, so an existing DIR is either left untouched or replaced whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vitjax import param_tree
+from vitjax.atomic_dir import atomic_directory
+
+
+class CheckpointFormatError(ValueError):
+    """A checkpoint directory or param tree that cannot be used; the message is one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Format:
+    name: str  # the record's "format"
+    version: int  # the record's "format_version" this code reads and writes
+    record_file: str
+    missing: str  # the message when the record file is absent; {path} is the directory
+
+
+BACKBONE = Format("vitjax.backbone", 1, "meta.json", "{path} is not a vitjax backbone directory: meta.json is missing")
+SEGMENTER = Format("vitjax.segmenter", 1, "model.json",
+                   "{path} holds no trained model (no model.json; has training finished?)")
+
+
+def check_shapes(params, expected: dict, what: str) -> None:
+    """Raise unless `params` has exactly the flat {name: shape} `expected`; `what` names the expectation."""
+    found = param_tree.shapes(params) if isinstance(params, dict) else {}
+    report = param_tree.mismatch_report(found, expected)
+    if report:
+        raise CheckpointFormatError(f"{what}: {report}")
+
+
+def save(out_dir, params, fmt: Format, record: dict, *, overwrite: bool = False) -> Path:
+    """Write `params` and the record (format fields added) to `out_dir` atomically; returns the directory."""
+    import orbax.checkpoint as ocp
+
+    host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    record = {"format": fmt.name, "format_version": fmt.version, **record}
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+        ocp.v1.save(tmp / "params", host)
+        (tmp / fmt.record_file).write_text(json.dumps(record, indent=2) + "\n")
+    return Path(out_dir).absolute()
+
+
+def read_record(directory, fmt: Format) -> dict:
+    """The parsed record of `directory`; CheckpointFormatError if missing, not JSON, or another format/version."""
+    directory = Path(directory)
+    path = directory / fmt.record_file
+    if not path.is_file():
+        raise CheckpointFormatError(fmt.missing.format(path=directory))
+    try:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointFormatError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(record, dict) or record.get("format") != fmt.name:
+        raise CheckpointFormatError(f"{path} is not a {fmt.name} file")
+    if record.get("format_version") != fmt.version:
+        raise CheckpointFormatError(
+            f"{path}: unsupported format_version {record.get('format_version')!r} (this is v{fmt.version})")
+    return record
+
+
+def load_params(directory, fmt: Format, expected: dict):
+    """The param tree of `directory` as float32 jax arrays, checked against the flat {name: shape} `expected`."""
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory)
+    if not (directory / "params").is_dir():
+        raise CheckpointFormatError(f"{directory} has no params/ checkpoint")
+    try:
+        params = ocp.v1.load((directory / "params").absolute())  # orbax wants absolute paths; numpy leaves
+    except Exception as e:  # orbax raises many types for a damaged checkpoint; report it on one line
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointFormatError(f"cannot read {directory / 'params'}: {first}") from None
+    check_shapes(params, expected, f"{directory / 'params'} does not match {fmt.record_file}")
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
