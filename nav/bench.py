@@ -35,6 +35,7 @@ import numpy as np
 from vitjax import controller, heads, preprocess, vit
 from vitjax.classes import CLASS_NAMES
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.output_path import check_writable
 from vitjax.resolution import resolution_error
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -275,6 +276,11 @@ def main(argv=None) -> int:
     errors = [resolution_error(r, "--resolutions") for r in args.resolutions]
     errors += [f"--depths must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
     errors += [f"--reps must be >= 1, got {args.reps}"] if args.reps < 1 else []
+    if args.json:
+        try:
+            check_writable(args.json, "--json")  # before minutes of timing, not after
+        except ValueError as e:
+            errors.append(str(e))
     errors = [e for e in errors if e]
     if errors:
         print(f"bench: error: {errors[0]}", file=sys.stderr)
@@ -309,7 +315,6 @@ def main(argv=None) -> int:
     if args.json:
         from vitjax import run_record
 
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         run_record.write(args.json, {"reps": args.reps, "rows": rows}, "nav.bench", argv)
         print(f"wrote {args.json}")
     return 0

@@ -35,6 +35,7 @@ import time
 from nav import infractions as inf
 from sim.client import MAPS_DIR, SimClient, SimError
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.output_path import check_writable
 from vitjax.resolution import resolution_error
 
 SCENES = {"lane": "vitjax_loop", "obstacles": "vitjax_obstacles"}
@@ -242,9 +243,12 @@ def main(argv=None) -> int:
         p.error(f"--latency-frames must be 1..300, got {a.latency_frames}")
     if not a.max_seconds > 0:
         p.error(f"--max-seconds must be > 0, got {a.max_seconds}")
-    for path in (a.json, a.plot):
-        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            p.error(f"cannot write {path}: no such directory")
+    for flag, path in (("--json", a.json), ("--plot", a.plot)):
+        if path:
+            try:
+                check_writable(path, flag)  # before the laps are driven
+            except ValueError as e:
+                p.error(str(e))
     if a.run:
         import vitjax
         from nav.policy import vit_policy

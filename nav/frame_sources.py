@@ -22,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vitjax import nav
+
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp"}
 
 
@@ -159,12 +161,10 @@ def open_source(spec: str):
 
 def check_frame(frame, expected_shape) -> str | None:
     """Why a frame must not be driven on, or None if it is fine."""
-    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:
-        return f"frame of shape {getattr(frame, 'shape', None)} is not (H, W, 3)"
-    if expected_shape is not None and frame.shape != expected_shape:
+    if not isinstance(frame, np.ndarray):
+        return f"frame of type {type(frame).__name__} is not a numpy array"
+    if frame.ndim == 3 and expected_shape is not None and frame.shape != expected_shape:
         return f"frame shape {frame.shape} differs from the stream's {expected_shape}"
-    if frame.dtype != np.uint8:
-        if not np.isfinite(frame).all():
-            return "frame contains NaN or Inf"
-        return f"frame dtype {frame.dtype} is not uint8"
-    return None
+    if frame.ndim == 3 and frame.dtype != np.uint8 and not np.isfinite(frame).all():
+        return "frame contains NaN or Inf"
+    return nav.frame_problem(frame)  # the contract of vitjax.nav.step

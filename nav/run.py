@@ -35,15 +35,21 @@ def main(argv=None) -> int:
     from nav import frame_sources, overlay, policy, robot_loop
     from sim.client import SimError
     from vitjax.cli_exit import EXIT_REFUSED
+    from vitjax.output_path import check_writable
 
     try:
         if args.rate <= 0:
             raise ValueError(f"--rate must be positive, got {args.rate}")
+        if args.frames is not None and args.frames < 1:
+            raise ValueError(f"--frames must be at least 1, got {args.frames}")
+        for flag, path in (("--record", args.record), ("--commands", args.commands)):
+            if path is not None:
+                check_writable(path, flag)  # before the model loads and the camera opens
         model = vitjax.load(args.run)
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=args.compute_dtype)
         source = frame_sources.open_source(args.source)
-    except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config
+    except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config or output path
         print(f"nav.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     wheels = source if isinstance(source, frame_sources.SimDrive) else frame_sources.CommandLog(args.commands)

@@ -22,6 +22,7 @@ import numpy as np
 
 from vitjax import attention_maps, preprocess, store, vit
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.output_path import check_writable
 from vitjax.resolution import check_resolution
 
 
@@ -69,7 +70,9 @@ def main(argv=None) -> int:
         check_resolution(args.resolution, "--resolution")
         params, config = vit.load(args.backbone)
         rgb = read_frame(args.frame)
-    except (ValueError, store.CheckpointFormatError) as e:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        check_writable(args.out, "--out")
+    except (ValueError, OSError, store.CheckpointFormatError) as e:  # OSError: --out's folder cannot be made
         print(f"show_attention: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
 
@@ -91,7 +94,6 @@ def main(argv=None) -> int:
     print(f"tokens {tuple(tokens.shape)}, patch features {tuple(features.shape)}, CLS attention {tuple(attn.shape)}")
     print(f"first call (compile + run) {compile_s:.2f} s, then {run_s * 1e3:.1f} ms per frame on {jax.devices()[0]}")
     resized = cv2.resize(rgb, (r, r), interpolation=cv2.INTER_LINEAR)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), attention_sheet(resized, maps)):
         print(f"show_attention: error: cannot write {args.out}", file=sys.stderr)
         return 1

@@ -22,6 +22,7 @@ from train import loader as loader_lib
 from train import steps, voc_dataset
 from vitjax import metrics, run_record, segmenter, store
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.output_path import check_writable
 
 
 def evaluate(params, config, split, resolution: int, loader, place, batch_size: int = 1, eval_step=None,
@@ -59,13 +60,14 @@ def main(argv=None) -> int:
         for r in args.resolution:
             voc_dataset.check_resolution(r)
         model = segmenter.load(args.run)
+        check_writable(args.json or args.run / f"evaluate_{args.split}.json", "--json")  # before the evaluation
         names = voc_dataset.read_class_names(args.data)
         if list(names) != list(model.class_names):
             raise voc_dataset.DatasetError(
                 f"{args.data}/class_names.txt {names} differs from the model's classes {list(model.class_names)}"
             )
         split = voc_dataset.load_split(args.data, args.split, len(names))
-    except (voc_dataset.DatasetError, store.CheckpointFormatError) as e:
+    except (ValueError, store.CheckpointFormatError) as e:  # DatasetError, a bad --json path
         print(f"evaluate: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     loader = loader_lib.Loader(args.workers)

@@ -52,7 +52,7 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     (vitjax/matmul.py), overriding the model's execution."""
     cfg = controller.ControllerConfig(task=task, **controller_args)
     ex = model.execution if compute_dtype is None else model.execution.replace(compute_dtype=compute_dtype)
-    config = NavConfig(model.config, cfg, int(resolution or model.resolution), ex)
+    config = NavConfig(model.config, cfg, model.resolution if resolution is None else resolution, ex)
     g = config.resolution // model.config.vit.patch_size
     pos = vit.pos_embed_for(model.params["backbone"], (g, g), model.config.vit)
     params = model.params
@@ -66,11 +66,31 @@ def initial_state():
     return jnp.zeros((), jnp.float32)
 
 
+def frame_problem(frame) -> str | None:
+    """Why `frame` is not what a camera gives, (H, W, 3) uint8 RGB; None if it is. Reads only shape and dtype."""
+    shape = getattr(frame, "shape", None)
+    if shape is None or len(shape) != 3 or shape[-1] != 3 or 0 in tuple(shape):
+        return f"frame of shape {None if shape is None else tuple(shape)} is not (H, W, 3)"
+    if frame.dtype != jnp.uint8:
+        return f"frame dtype {frame.dtype} is not uint8"
+    return None
+
+
+def check_frame(frame) -> None:
+    """TypeError unless `frame` is (H, W, 3) uint8 RGB. A float frame is refused rather than guessed at (in [0, 1]
+    or 0..255? NaNs?); checked on shapes and dtypes, so under jit it costs nothing per frame."""
+    problem = frame_problem(frame)
+    if problem:
+        raise TypeError(f"nav.step takes a camera frame, (H, W, 3) uint8 RGB: {problem}")
+
+
 def segment_and_steer(params, frame, phi, config: NavConfig):
     """frame (H, W, 3) uint8 RGB at camera resolution, phi () float32 -> (phi_next, out); params as in `Pilot`.
+    Any other frame (float, grey, batched, RGBA) raises TypeError when the function is traced.
 
     out: class_map (R/8, R/8) int32, left/right weighted masks, left_energy, right_energy, steer, v, omega,
     hand_pixels (see controller.steer)."""
+    check_frame(frame)
     r = config.resolution
     resized = image_resize.resize_linear(frame, (r, r))  # (R, R, 3) uint8, as cv2 INTER_LINEAR
     images = preprocess.normalize_uint8(resized)[None]  # (1, R, R, 3)
@@ -86,6 +106,7 @@ _compiled = jax.jit(segment_and_steer, static_argnums=3)
 
 def step(params, frame, phi):
     """The robot loop's entry point: `params` is a Pilot (or a loaded model: lane task at its resolution)."""
+    check_frame(frame)  # before jit converts it (a float64 frame would be reported as float32)
     p = params if isinstance(params, Pilot) else pilot(params)
     return _compiled(p.params, frame, phi, p.config)
 

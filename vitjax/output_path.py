@@ -1,0 +1,27 @@
+"""Check an output file's path before the work that produces it starts, so a typo costs one line, not a run.
+
+    check_writable(path, "--json")   -> the path, or ValueError("--json runs/x/out.json: no such directory runs/x")
+
+A file output is writable when its directory exists and is writable and the path itself is not a directory.
+Nothing is created: a check that made directories would leave debris behind a refused command.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def check_writable(path, flag: str) -> Path:
+    """`path` unchanged when a file can be written there; ValueError with one line naming `flag` otherwise."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory")
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: no such directory {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: directory {parent} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{flag} {path}: file is not writable")
+    return path
