@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 
+NEEDS_TORCH = "needs torch: pip install -e '.[torch]'"  # the README's install of the optional extra
+
+
 class CheckpointError(ValueError):
     """A file that is not an acceptable checkpoint. The message is one line."""
 
@@ -46,7 +49,7 @@ def torch_load(path: Path):
     try:
         import torch
     except ImportError:
-        raise CheckpointError("reading .pth files needs torch: pip install 'vitjax[torch]'") from None
+        raise CheckpointError(f"reading .pth files {NEEDS_TORCH}") from None
     try:
         with warnings.catch_warnings(), torch.serialization.safe_globals([argparse.Namespace]):
             warnings.simplefilter("ignore")  # e.g. torch's pickle-protocol notice: the error line says enough

@@ -5,7 +5,9 @@
 Accepts the plain DINO state_dict, DINO's training checkpoint (teacher taken) and timm's names. Every key and
 shape is checked against the architecture before anything is written; a refusal is one line on stderr and exit
 code 2. The output (orbax params + meta.json) is written to a temporary directory and renamed into place, so an
-existing --out is never half-overwritten (it is kept unless --overwrite is given).
+existing --out is never half-overwritten. It is kept unless --overwrite is given, and even then replaced only when
+it is empty or a backbone directory this converter wrote; never when it is or contains the --checkpoint, nor the
+current directory or a parent of it (vitjax/atomic_dir.py).
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ import sys
 from pathlib import Path
 
 from convert import checkpoint_reader, dino_names
-from vitjax import param_tree, vit
+from vitjax import param_tree, store, vit
+from vitjax.atomic_dir import OutputRefused, check_output
 from vitjax.cli_exit import EXIT_REFUSED
 
 
@@ -44,8 +47,9 @@ def select(sd: dict, blocks: int | None) -> tuple[dict, vit.ViTConfig, int]:
 def convert(checkpoint, out, blocks: int | None = None, overwrite: bool = False) -> dict:
     """Convert and write; returns the `source` record stored in meta.json."""
     checkpoint, out = Path(checkpoint), Path(out)
-    if out.exists() and not overwrite:
-        raise ConversionError(f"--out {out} already exists; pass --overwrite to replace it")
+    # Before reading the checkpoint (seconds for the real one); store.save checks again before its rename.
+    check_output(out, overwrite=overwrite, owner=store.owner(store.BACKBONE), inputs=[("--checkpoint", checkpoint)],
+                 flag="--out")
     try:
         sd, layout, dropped = checkpoint_reader.read(checkpoint)
     except checkpoint_reader.CheckpointError as e:
@@ -71,7 +75,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         info = convert(args.checkpoint, args.out, args.blocks, args.overwrite)
-    except ConversionError as e:
+    except (ConversionError, OutputRefused) as e:  # store.OutputRefused is an OutputRefused too
         print(f"dino_to_flax: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
     except OSError as e:

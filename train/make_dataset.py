@@ -6,7 +6,9 @@
 `sim` renders frames from the Duckietown simulator (needs `bash sim/setup.sh` once) at poses spread along
 the lanes with realistic offsets and heading errors, with per-pixel labels from the simulator's own scene
 (sim). `labelme` imports labelme JSON files (the authors' real-data path). Both split 70/15/15 with
-`--seed` (default 42), write atomically, and refuse bad input with one line and exit code 2.
+`--seed` (default 42), write atomically, and refuse bad input with one line and exit code 2. `--out` is checked
+before any work: it never is, contains or lies inside `--in`, is never the current directory or a parent of it,
+and an existing one is replaced (`--overwrite`) only when it is empty or a dataset this command wrote.
 """
 
 from __future__ import annotations
@@ -18,7 +20,12 @@ from pathlib import Path
 from tqdm import tqdm
 
 from train import labelme_import, voc_writer
+from vitjax.atomic_dir import check_output
 from vitjax.cli_exit import EXIT_REFUSED
+
+
+def inputs_of(args) -> list[tuple[str, Path]]:
+    return [("--in", args.in_dir)] if args.source == "labelme" else []
 
 
 def run_labelme(args) -> dict:
@@ -30,8 +37,10 @@ def run_labelme(args) -> dict:
             yield i, path.stem, rgb, label
 
     info = {"source": "labelme", "input": str(args.in_dir)}
+    # Images read through imagePath may lie outside --in (e.g. in an earlier dataset): inputs all the same.
+    inputs = inputs_of(args) + labelme_import.referenced_images(paths)
     return voc_writer.write_dataset(args.out, len(paths), samples(), seed=args.seed, overwrite=args.overwrite,
-                                    info=info)
+                                    info=info, inputs=inputs)
 
 
 def run_sim(args) -> dict:
@@ -54,10 +63,11 @@ def main(argv=None) -> int:
         p.add_argument("--seed", type=int, default=42, help="split (and, for sim, pose) seed")
         p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = parser.parse_args(argv)
-    if args.out.exists() and not args.overwrite:
-        print(f"make_dataset: error: --out {args.out} already exists; pass --overwrite to replace it", file=sys.stderr)
-        return EXIT_REFUSED
     try:
+        # Before reading or rendering anything: a refused --out costs one line, not a simulator run. The writer
+        # checks again just before its rename.
+        check_output(args.out, overwrite=args.overwrite, owner=voc_writer.DATASET_OWNER, inputs=inputs_of(args),
+                     flag="--out")
         info = run_sim(args) if args.source == "sim" else run_labelme(args)
     except (ValueError, RuntimeError) as e:  # LabelmeError, SimError, bad arguments: all one line
         print(f"make_dataset: error: {e}", file=sys.stderr)

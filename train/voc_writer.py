@@ -9,7 +9,9 @@
     OUT/contact_sheet.png                   every visualisation, small, split by split
     OUT/dataset.json                        how it was made, class pixel frequencies
 
-The whole directory is written atomically (vitjax.atomic_dir).
+The whole directory is written atomically (vitjax.atomic_dir). An existing OUT is replaced only when it is
+empty or is a dataset this writer made (dataset.json as above, and only the entries listed above): see
+`DATASET_OWNER`.
 """
 
 from __future__ import annotations
@@ -20,10 +22,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vitjax.atomic_dir import atomic_directory
+from vitjax.atomic_dir import atomic_directory, directory_owner
 from vitjax.classes import CLASS_NAMES, IGNORE_COLOUR, IGNORE_ID, IGNORE_NAME, voc_colormap
 
 SPLITS = ("train", "val", "test")
+SOURCES = ("labelme", "gym-duckietown")  # dataset.json "source" of the two importers (make_dataset labelme/sim)
+# dataset.json carries no format tag (and the bundled dataset must stay byte-identical to what the command
+# writes), so ours are recognised by the fields _Writer always writes.
+RECORD_FIELDS = ("source", "n", "split_seed", "splits", "class_pixel_frequency")
+ENTRIES = ("class_names.txt", "contact_sheet.png", "dataset.json", *SPLITS)
+
+
+def _is_our_record(record: dict) -> bool:
+    return record.get("source") in SOURCES and all(k in record for k in RECORD_FIELDS)
+
+
+DATASET_OWNER = directory_owner("vitjax dataset", "dataset.json", _is_our_record, ENTRIES)
 
 
 def colorize(label: np.ndarray) -> np.ndarray:
@@ -59,11 +73,12 @@ def split_of(n: int, seed: int = 42, fractions=(0.7, 0.15, 0.15)) -> list[str]:
     return names
 
 
-def write_dataset(out_dir, n: int, samples, *, seed: int = 42, overwrite: bool = False, info=None) -> dict:
+def write_dataset(out_dir, n: int, samples, *, seed: int = 42, overwrite: bool = False, info=None,
+                  inputs=()) -> dict:
     """Write `samples` atomically: an iterable of (index in 0..n-1, stem, rgb uint8 (H, W, 3), label int (H, W)),
     in any order. The index picks the split. Returns the dataset.json record. Nothing appears at `out_dir`
-    unless all n samples were written."""
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    unless all n samples were written. `inputs`: (flag, path) pairs the output must keep clear of."""
+    with atomic_directory(out_dir, overwrite=overwrite, owner=DATASET_OWNER, inputs=inputs, flag="--out") as tmp:
         writer = _Writer(tmp, n, seed, info)
         seen = set()
         for index, stem, rgb, label in samples:

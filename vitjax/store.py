@@ -7,7 +7,8 @@ Two formats use it: a converted backbone (`vitjax.vit.save` / `vit.load`: DIR/me
 segmenter (`vitjax.segmenter.save` / `vitjax.load`: RUN/model/model.json). Reading is strict (the record's
 format and version, every expected key with its exact shape, nothing extra) and every failure is one
 `CheckpointFormatError` with a one-line message. Writing is atomic: a temporary sibling directory renamed into
-place, so an existing DIR is either left untouched or replaced whole.
+place, so an existing DIR is either left untouched or replaced whole; it is replaced only when it is empty or
+holds exactly a checkpoint of the same format (vitjax/atomic_dir.py's overwrite rule), else `OutputRefused`.
 """
 
 from __future__ import annotations
@@ -20,12 +21,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vitjax import param_tree
+from vitjax import atomic_dir, param_tree
 from vitjax.atomic_dir import atomic_directory
 
 
 class CheckpointFormatError(ValueError):
     """A checkpoint directory or param tree that cannot be used; the message is one line."""
+
+
+class OutputRefused(CheckpointFormatError, atomic_dir.OutputRefused):
+    """An existing directory `save` will not replace (foreign files, the working directory, ...). Both a
+    CheckpointFormatError (what callers of the store already catch) and an atomic_dir.OutputRefused."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,15 +55,24 @@ def check_shapes(params, expected: dict, what: str) -> None:
         raise CheckpointFormatError(f"{what}: {report}")
 
 
+def owner(fmt: Format) -> atomic_dir.Owner:
+    """Which existing directories a save of `fmt` may replace: empty, or its record (any version) + params/."""
+    return atomic_dir.directory_owner(fmt.name.replace(".", " "), fmt.record_file,
+                                      lambda record: record.get("format") == fmt.name, ("params", fmt.record_file))
+
+
 def save(out_dir, params, fmt: Format, record: dict, *, overwrite: bool = False) -> Path:
     """Write `params` and the record (format fields added) to `out_dir` atomically; returns the directory."""
     import orbax.checkpoint as ocp
 
     host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
     record = {"format": fmt.name, "format_version": fmt.version, **record}
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
-        ocp.v1.save(tmp / "params", host)
-        (tmp / fmt.record_file).write_text(json.dumps(record, indent=2) + "\n")
+    try:
+        with atomic_directory(out_dir, overwrite=overwrite, owner=owner(fmt)) as tmp:
+            ocp.v1.save(tmp / "params", host)
+            (tmp / fmt.record_file).write_text(json.dumps(record, indent=2) + "\n")
+    except atomic_dir.OutputRefused as e:
+        raise OutputRefused(str(e)) from None
     return Path(out_dir).absolute()
 
 
