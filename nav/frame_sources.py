@@ -9,6 +9,9 @@ seconds), `finished` (no frame will ever come again: end of a file or folder) an
                                      slow for are skipped, as a live camera would)
     open_source("0")                 camera index 0 (OpenCV), read by a thread that keeps the newest frame
     open_source("frames/")           a folder of images, in name order, one per loop tick
+
+A Duckiebot (`--source duckiebot:NAME`) is source and sink too: nav/duckiebot.py. A live source may set `fault`
+(why `latest` gave None, when it knows more than "nothing new") and raises SourceLost when it is gone for good.
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp"}
 
 class SourceError(ValueError):
     """A source that cannot be opened. One line."""
+
+
+class SourceLost(RuntimeError):
+    """A live source gone for good while driving (a robot unreachable past its reconnect timeout). One line."""
 
 
 class CaptureSource:
@@ -142,6 +149,21 @@ class CommandLog:
     def close(self):
         if self._f is not sys.stdout:
             self._f.close()
+
+
+class AlsoLogged:
+    """A sink whose commands are also written to a CommandLog; closing it closes the log only (the sink is the
+    source, closed by its owner)."""
+
+    def __init__(self, sink, log: CommandLog):
+        self.sink, self.log = sink, log
+
+    def send(self, v: float, omega: float):
+        self.sink.send(v, omega)
+        self.log.send(v, omega)
+
+    def close(self):
+        self.log.close()
 
 
 def open_source(spec: str):

@@ -2,11 +2,13 @@
 
 Every tick: take the newest frame, run the policy (one compiled call), send (v, omega). The wheels get
 (0, 0) instead, and the loop says why, when:
-  - no frame arrives within `frame_timeout` (default one period): a lost camera stops the robot;
+  - no frame arrives within `frame_timeout` (default one period): a lost camera stops the robot (a source that
+    knows why, e.g. a dropped robot connection, says so in its `fault`);
   - the frame has the wrong shape, dtype, or NaN/Inf values;
   - the policy raises, or returns a non-finite command.
-(0, 0) is also the last command sent, whatever ends the loop: end of input, Ctrl-C (SIGINT), SIGTERM or
-an error. Per-frame latency (frame in -> command ready) is recorded.
+(0, 0) is also the last command sent, whatever ends the loop: end of input, Ctrl-C (SIGINT), SIGTERM, a
+source lost for good (SourceLost: stats["lost"] says why) or an error. Per-frame latency (frame in -> command
+ready) is recorded.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import math
 import signal
 import time
 
-from nav.frame_sources import check_frame
+from nav.frame_sources import SourceLost, check_frame
 
 
 def _sigterm_as_interrupt(signum, frame):
@@ -54,7 +56,7 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
             if frame is None:
                 if source.exhausted:
                     break
-                stop(f"no frame within {frame_timeout:.3f} s")
+                stop(getattr(source, "fault", None) or f"no frame within {frame_timeout:.3f} s")
                 continue
             problem = check_frame(frame, expected_shape)
             if problem:
@@ -85,6 +87,9 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
     except KeyboardInterrupt:
         stats["reason"] = "interrupted"
         log("stop: interrupted")
+    except SourceLost as e:  # e.g. a robot unreachable past its reconnect timeout: end the run, say why
+        stats["reason"], stats["lost"] = "source lost", str(e)
+        log(f"stop: {e}")
     finally:
         wheels.send(0.0, 0.0)  # always the last command
         if previous is not None:

@@ -1,12 +1,17 @@
-"""Drive with a trained model: the robot loop over a simulator, video, camera or folder of frames.
+"""Drive with a trained model: the robot loop over a simulator, a Duckiebot, video, camera or folder of frames.
 
     python -m nav.run --run runs/cpu --source sim:vitjax_loop --task lane --resolution 240 --frames 300 --record runs/drive.mp4
     python -m nav.run --run runs/cpu --source drive.mp4 --task obstacles --commands runs/commands.jsonl
     python -m nav.run --run runs/cpu --source 0 --task lane           # camera index 0
+    python -m nav.run --run runs/cpu --source duckiebot:vitbot --host vitbot.local --resolution 240   # a robot
+    python -m nav.run --run runs/cpu --source duckiebot:vitbot --calibration kinematics/vitbot.yaml
 
-With the simulator the commands drive the simulated Duckiebot; otherwise they are written as JSON lines
-(`--commands`, default stdout), the hand-off point to a robot's wheel driver. Fail-safes (no frame within a
-period, a bad frame, a model error) send (0, 0) and say why; Ctrl-C sends (0, 0) last.
+With the simulator the commands drive the simulated Duckiebot; with `duckiebot:NAME` the robot's camera is the
+source and its wheels take the commands through dt-core's kinematics (nav/duckiebot.py, nav/kinematics.py;
+`--commands` also logs them); otherwise they are written as JSON lines (`--commands`, default stdout).
+Fail-safes (no frame within a period, a bad frame, a model error, a dropped robot connection) send (0, 0) and
+say why; Ctrl-C or SIGTERM sends (0, 0) last. A robot unreachable for --reconnect-timeout s ends the run with
+exit code 1 and one line saying so.
 """
 
 from __future__ import annotations
@@ -15,11 +20,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from nav import duckiebot_cli  # light: the SDK loads only when a robot is the source
+
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nav.run", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True, type=Path, help="training run directory (or its model/)")
-    parser.add_argument("--source", required=True, help="sim[:MAP], a video file, a camera index, or a folder")
+    parser.add_argument("--source", required=True,
+                        help="sim[:MAP], duckiebot:NAME, a video file, a camera index, or a folder")
     parser.add_argument("--task", choices=("lane", "obstacles"), default="lane")
     parser.add_argument("--resolution", type=int, default=None, help="network input R (default: training R)")
     parser.add_argument("--form", choices=("proportional", "integrating"), default="proportional")
@@ -29,6 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
     parser.add_argument("--commands", type=Path, default=None, help="JSON-lines command log (no simulator)")
+    duckiebot_cli.add_arguments(parser)
     args = parser.parse_args(argv)
 
     import vitjax  # imported after parsing, so that --help and usage errors stay quick
@@ -37,6 +46,7 @@ def main(argv=None) -> int:
     from vitjax.cli_exit import EXIT_REFUSED
     from vitjax.output_path import check_writable
 
+    log = lambda msg: print(f"nav.run: {msg}", file=sys.stderr, flush=True)
     try:
         if args.rate <= 0:
             raise ValueError(f"--rate must be positive, got {args.rate}")
@@ -48,13 +58,21 @@ def main(argv=None) -> int:
         model = vitjax.load(args.run)
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=args.compute_dtype)
-        source = frame_sources.open_source(args.source)
+        if args.source.startswith("duckiebot:"):
+            source = duckiebot_cli.open_link(args.source, args, log)
+        else:
+            source = frame_sources.open_source(args.source)
     except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config or output path
         print(f"nav.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
-    wheels = source if isinstance(source, frame_sources.SimDrive) else frame_sources.CommandLog(args.commands)
+    if isinstance(source, frame_sources.SimDrive):
+        wheels = source
+    elif args.source.startswith("duckiebot:"):  # the robot's wheels; --commands also logs what they were sent
+        logged = args.commands is not None
+        wheels = frame_sources.AlsoLogged(source, frame_sources.CommandLog(args.commands)) if logged else source
+    else:
+        wheels = frame_sources.CommandLog(args.commands)
     recorder = overlay.OverlayRecorder(args.record, args.rate) if args.record else None
-    log = lambda msg: print(f"nav.run: {msg}", file=sys.stderr, flush=True)
     log(f"driving {args.task} at {pilot.pilot.config.resolution}x{pilot.pilot.config.resolution} from {args.source}")
     try:
         stats = robot_loop.run_loop(source, wheels, pilot, rate_hz=args.rate, max_frames=args.frames,
@@ -70,6 +88,9 @@ def main(argv=None) -> int:
         log(f"fail-safe stops: {stats['stops']}")
     if recorder:
         log(f"wrote {args.record}")
+    if stats.get("lost"):
+        print(f"nav.run: error: {stats['lost']}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 
