@@ -8,17 +8,115 @@ is ranked by (val mAcc, -epoch), so the first epoch to reach the best score is k
 ModelCheckpoint(mode="max"). A save is atomic (orbax writes `<epoch>.orbax-checkpoint-tmp-*` and renames it), so
 a run killed mid-save keeps its previous latest checkpoint. Restoring always passes the abstract state, so optax
 NamedTuples come back as NamedTuples.
+
+Every orbax failure (a damaged checkpoint, a full disk, any storage error) becomes one `CheckpointError` with a
+one-line message; orbax's own log records and traceback prints of a failed operation are kept off stderr
+(`quiet_orbax_leftovers`, `orbax_quiet`). `survey` tells intact from damaged checkpoints by loading each one, and
+`set_aside` moves a damaged one out of orbax's sight (to RUN/checkpoints/damaged/), never deleting it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import logging
+import os
+import re
+import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from vitjax import store
+
 training = ocp.v1.training
+
+
+class CheckpointError(store.CheckpointFormatError):
+    """A checkpoint that cannot be read or written; the message is one line, `why` its cause alone."""
+
+    def __init__(self, message: str, why: str = ""):
+        super().__init__(message)
+        self.why = why or message
+
+
+def reason(error: BaseException) -> str:
+    """One line for an orbax/tensorstore failure: the innermost cause (orbax wraps it several times over), with an
+    OS error (e.g. a full disk) spelled as the OS spells it."""
+    while (error.__cause__ or error.__context__) is not None:
+        error = error.__cause__ or error.__context__
+    text = str(error).strip()
+    code = re.search(r"os_error_code='(\d+)'", text)
+    if code:
+        return f"{os.strerror(int(code.group(1)))} (errno {code.group(1)})"
+    if isinstance(error, OSError) and error.strerror:
+        return error.strerror
+    first = text.splitlines()[0] if text else type(error).__name__
+    return first if len(first) <= 300 else first[:297] + "..."
+
+
+_ORBAX = f"{os.sep}orbax{os.sep}"
+
+
+def _is_orbax_leftover(unraisable) -> bool:
+    """A report of a failed orbax operation's leftovers: a callback into its closed event loop, or one of its
+    coroutines garbage-collected with the failure it already raised to us."""
+    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+        return True
+    code = getattr(unraisable.object, "cr_code", None)
+    return code is not None and _ORBAX in code.co_filename
+
+
+def _not_an_orbax_task_report(record: logging.LogRecord) -> bool:
+    """asyncio logs "Task exception was never retrieved" for each of a failed orbax read's parallel tasks when the
+    task is collected, sometimes epochs later; the failure itself was raised to us."""
+    text = record.getMessage()
+    return not ("exception was never retrieved" in text and _ORBAX in text)
+
+
+def quiet_orbax_leftovers() -> None:
+    """Process-wide: drop the reports tensorstore and asyncio print after an orbax operation failed.
+
+    When a save or load fails, orbax closes its event loop while tensorstore still has callbacks queued for it;
+    each one then fails and is reported through sys.unraisablehook as a bare "Event loop is closed" traceback,
+    dozens of them; its coroutines and tasks that held the failure are reported again when collected ("Exception
+    ignored in: <coroutine ...>", asyncio's "Task exception was never retrieved"). All of that comes after the
+    real error was raised (and reported by us on one line). Every other report passes."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_orbax_leftovers", False):
+        return
+
+    def hook(unraisable):
+        if not _is_orbax_leftover(unraisable):
+            previous(unraisable)
+
+    hook._drops_orbax_leftovers = True
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_not_an_orbax_task_report)
+
+
+@contextlib.contextmanager
+def orbax_quiet():
+    """Hold back absl/orbax log records during one orbax operation: replayed if it succeeds, dropped if it fails
+    (orbax logs each failure with a full traceback from its threads; the caller reports it on one line)."""
+    logger = logging.getLogger("absl")
+    held = []
+
+    def hold(record):
+        held.append(record)
+        return False
+
+    logger.addFilter(hold)
+    try:
+        yield
+    except BaseException:
+        logger.removeFilter(hold)
+        raise
+    logger.removeFilter(hold)
+    for record in held:
+        logger.handle(record)
 
 
 def _rank(metrics):
@@ -29,14 +127,22 @@ class PhaseCheckpoints:
     def __init__(self, directory):
         self.directory = Path(directory).absolute()
         policies = training.preservation_policies
-        self._ckptr = training.Checkpointer(
-            self.directory,
-            save_decision_policy=training.save_decision_policies.FixedIntervalPolicy(1),
-            preservation_policy=policies.AnyPreservationPolicy(
-                [policies.LatestN(1), policies.BestN(get_metric_fn=_rank, n=1)]
-            ),
-            cleanup_tmp_directories=True,  # remove what a killed save left behind
-        )
+        try:
+            with orbax_quiet():
+                self._ckptr = training.Checkpointer(
+                    self.directory,
+                    save_decision_policy=training.save_decision_policies.FixedIntervalPolicy(1),
+                    preservation_policy=policies.AnyPreservationPolicy(
+                        [policies.LatestN(1), policies.BestN(get_metric_fn=_rank, n=1)]
+                    ),
+                    cleanup_tmp_directories=True,  # remove what a killed save left behind
+                )
+        except Exception as e:
+            raise CheckpointError(f"cannot open the checkpoints in {self.directory}: {reason(e)}", reason(e)) from None
+
+    def held(self) -> dict:
+        """{epoch: its metrics (None if orbax has none)} of every checkpoint orbax holds, ascending."""
+        return {int(c.step): c.metrics for c in self._ckptr.checkpoints}
 
     @property
     def latest_epoch(self) -> int:
@@ -53,16 +159,77 @@ class PhaseCheckpoints:
         return dict(max(scored, key=lambda c: _rank(c.metrics)).metrics) if scored else None
 
     def save(self, epoch: int, state, val_macc: float) -> None:
+        """Atomic (orbax renames a finished temporary directory), so a failed save keeps the earlier checkpoints."""
         host = jax.tree.map(np.asarray, state)  # copies to host: `state` may be donated by the next step
-        saved = self._ckptr.save(epoch, host, metrics={"val_macc": float(val_macc), "epoch": int(epoch)})
+        try:
+            with orbax_quiet():
+                saved = self._ckptr.save(epoch, host, metrics={"val_macc": float(val_macc), "epoch": int(epoch)})
+        except Exception as e:
+            raise CheckpointError(f"cannot save checkpoint {self.directory / str(epoch)}: {reason(e)}; the earlier "
+                                  "checkpoints are kept", reason(e)) from None
         if not saved:
-            raise RuntimeError(f"orbax did not save epoch {epoch} in {self.directory}")
+            raise CheckpointError(f"orbax did not save epoch {epoch} in {self.directory}")
 
     def load(self, epoch: int, abstract_state):
-        return self._ckptr.load(epoch, abstract_state)
+        try:
+            with orbax_quiet():
+                return self._ckptr.load(epoch, abstract_state)
+        except Exception as e:
+            why = reason(e)
+            raise CheckpointError(f"cannot read checkpoint {self.directory / str(epoch)}: {why}", why) from None
 
     def close(self):
-        self._ckptr.close()
+        """Waits for orbax's background work; after a failed save orbax raises that failure again here."""
+        try:
+            with orbax_quiet():
+                self._ckptr.close()
+        except Exception as e:
+            raise CheckpointError(f"cannot finish writing the checkpoints in {self.directory}: {reason(e)}",
+                                  reason(e)) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Survey:
+    """What one phase directory holds: the intact epochs with their metrics, and the damaged ones with why."""
+
+    intact: dict  # epoch -> metrics {"val_macc", "epoch"} (None if orbax has none)
+    damaged: dict  # epoch -> one-line reason
+
+    @property
+    def best(self) -> int | None:
+        scored = {e: m for e, m in self.intact.items() if m}
+        return max(scored, key=lambda e: _rank(scored[e])) if scored else None
+
+
+def survey(directory, abstract_state) -> Survey:
+    """Load every checkpoint orbax holds in `directory` (nothing is written): which are intact, which damaged."""
+    ck = PhaseCheckpoints(directory)
+    try:
+        metrics = ck.held()
+        intact, damaged = {}, {}
+        for epoch in sorted(metrics, reverse=True):
+            try:
+                ck.load(epoch, abstract_state)
+                intact[epoch] = metrics[epoch]
+            except CheckpointError as e:
+                damaged[epoch] = e.why
+    finally:
+        ck.close()
+    return Survey(intact, damaged)
+
+
+def set_aside(directory, epoch: int, run_dir) -> Path:
+    """Move checkpoint `epoch` of phase directory `directory` to RUN/checkpoints/damaged/<phase>-<epoch>[-n]: out
+    of orbax's sight (it would otherwise stay the latest, or clash with the epoch being saved again), not lost."""
+    source = Path(directory) / str(epoch)
+    aside = Path(run_dir) / "checkpoints" / "damaged"
+    aside.mkdir(parents=True, exist_ok=True)
+    target, n = aside / f"{Path(directory).name}-{epoch}", 1
+    while target.exists():
+        n += 1
+        target = aside / f"{Path(directory).name}-{epoch}-{n}"
+    source.rename(target)
+    return target
 
 
 def abstract(tree):

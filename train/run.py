@@ -11,10 +11,21 @@ orbax keeps the latest and the best checkpoint per phase. --resume continues a k
 data and augmentations depend only on (seed, phase, epoch), so a resumed run ends with the same metrics as an
 uninterrupted one. Outputs in --out: config.json, metrics.jsonl, curves.png, checkpoints/, model/ (best model of
 the last phase, for `vitjax.load`), test_metrics.json, predictions.png. Bad input: one line on stderr, exit 2.
+
+A run directory belongs to one process (train/run_lock.py): a second train.run on it, new or --resume, is
+refused while the first lives; the lock goes with its holder, SIGKILL included. --resume continues the directory
+--out names, wherever it was created (config.json's "out" is only a record): after `mv A B`, `--out B --resume`
+continues B; a copy never writes into its original. Everything --resume reads is checked before anything is
+written: config.json strictly (train/run_config.py), the dataset's classes against the run's, metrics.jsonl (a
+torn last line is dropped with a warning), and every checkpoint orbax holds: a damaged one is set aside to
+checkpoints/damaged/ and the run continues from the newest intact one (the best of the phase, or the previous
+phase's best, restarting the phase), saying which; none intact is refused. Storage errors during the run (a full
+disk, orbax or OS errors) are one line, exit 2, and keep the checkpoints written before.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -28,10 +39,13 @@ import numpy as np
 
 from tqdm import tqdm
 
-from train import checkpoints, evaluate, plots, run_config, steps, voc_dataset
+from train import augment, checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps, voc_dataset
 from train import loader as loader_lib
 from vitjax import heads, segmenter, store, vit
 from vitjax.cli_exit import EXIT_REFUSED
+
+REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError, run_metrics.MetricsError,
+           run_lock.RunInUse)
 
 
 def _truncate(params, config: vit.ViTConfig, blocks):
@@ -43,14 +57,16 @@ def _truncate(params, config: vit.ViTConfig, blocks):
     return params, dataclasses.replace(config, depth=blocks)
 
 
-def initial_params(cfg: run_config.RunConfig, num_classes: int):
-    """(params {"backbone", "head"}, SegmenterConfig, source description)."""
+def initial_params(cfg: run_config.RunConfig, num_classes: int, warn: bool = True):
+    """(params {"backbone", "head"}, SegmenterConfig, source description). warn: about the recipe (a resumed
+    run said it when it started)."""
     key = jax.random.key(cfg.seed)
     head_cfg = heads.HeadConfig(cfg.head, num_classes)
     head = heads.init(jax.random.fold_in(key, 1), head_cfg)
     if cfg.init == "random":
-        print("train.run: warning: --init random trains from an untrained backbone; the paper's results need "
-              "the DINO weights (python -m convert.dino_to_flax)", file=sys.stderr)
+        if warn:
+                print("train.run: warning: --init random trains from an untrained backbone; the paper's results need "
+                  "the DINO weights (python -m convert.dino_to_flax)", file=sys.stderr)
         vit_cfg = vit.ViTConfig(depth=cfg.blocks or 12)
         return {"backbone": vit.init(jax.random.fold_in(key, 0), vit_cfg), "head": head}, \
             segmenter.SegmenterConfig(vit_cfg, head_cfg), "random"
@@ -65,51 +81,145 @@ def initial_params(cfg: run_config.RunConfig, num_classes: int):
     if not path.is_dir():
         raise run_config.ConfigError(f"--init {path}: no such directory (a backbone dir, a run dir, or random)")
     backbone, vit_cfg = _truncate(*vit.load(path), cfg.blocks)
-    if cfg.phase == "finetune":
+    if cfg.phase == "finetune" and warn:
         print("train.run: warning: --phase finetune from a backbone starts with an untrained head; the paper "
               "finetunes from the best head checkpoint (--init RUN_DIR of a head run)", file=sys.stderr)
     return {"backbone": backbone, "head": head}, segmenter.SegmenterConfig(vit_cfg, head_cfg), f"backbone {path}"
 
 
-class Metrics:
-    """RUN/metrics.jsonl: one record per finished epoch, written before that epoch's checkpoint."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.records = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
-
-    def keep_until(self, done: dict) -> None:
-        """On resume: drop records of epochs whose checkpoint was never written (killed between the two)."""
-        self.records = [r for r in self.records if r["epoch"] <= done.get(r["phase"], 0)]
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in self.records))
-        os.replace(tmp, self.path)
-
-    def append(self, record: dict) -> None:
-        self.records.append(record)
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+def check_labelled(data: dict, resolution: int, where) -> None:
+    """Refuse data with nothing to learn from or score, before the first epoch rather than after it: a training
+    split whose every pixel is -1 (ignore), or a val/test split with no labelled patch at `resolution`."""
+    if not any((label >= 0).any() for label in data["train"].labels):
+        raise voc_dataset.DatasetError(f"{where}: every label of split 'train' is -1 (ignore): no labelled pixel, "
+                                       "nothing to learn from")
+    for name in ("val", "test"):
+        if not any((augment.targets(label, resolution) >= 0).any() for label in data[name].labels):
+            raise voc_dataset.DatasetError(f"{where}: split {name!r} has no labelled patch at resolution "
+                                           f"{resolution} (every label is -1 there): nothing to score")
 
 
-def train_phase(phase, phase_index, cfg, model_cfg, params, data, loader, place, log: Metrics, kill_at):
-    """Run (or resume) one phase; returns the best state's params (host arrays) and its validation metrics.
+def check_same_run(path, saved: dict, model: dict) -> None:
+    """--resume: the model the settings give must be the one config.json recorded (and the checkpoints hold);
+    names the setting that differs (an edited config.json), instead of orbax failing on shapes later."""
+    now = json.loads(json.dumps(model))  # as config.json holds it (tuples as lists)
+    named = {"vit.depth": "blocks", "head.kind": "head"}  # any other architecture field comes from --init
+    for part in ("vit", "head"):
+        for key in sorted(set(now[part]) | set(saved[part])):
+            if now[part].get(key) != saved[part].get(key):
+                raise run_config.ConfigError(
+                    f"{path}: the settings give model.{part}.{key} = {now[part].get(key)!r}, but the run was made "
+                    f"with {saved[part].get(key)!r} (field {named.get(f'{part}.{key}', 'init')!r} edited?)")
+    if now["init"] != saved["init"]:
+        raise run_config.ConfigError(f"{path}: the settings give model.init = {now['init']!r}, but the run was "
+                                     f"made with {saved['init']!r} (field 'init' edited?)")
+
+
+def _abstract_state(phase: str, cfg, params):
+    tx = steps.optimizer(phase, params, cfg.lr_head if phase == "head" else cfg.lr_finetune)
+    return tx, checkpoints.abstract(jax.eval_shape(lambda p: steps.init_state(p, tx), params))
+
+
+def resume_points(cfg, params) -> tuple[dict, list, list]:
+    """--resume: check every checkpoint orbax holds (nothing is written yet).
+
+    Returns ({phase: epoch to continue from}, [(phase, epoch) to set aside], [warnings]). A damaged checkpoint is
+    set aside and the phase continues from its newest intact one; a phase with none intact starts again from the
+    previous phase's best; the first phase with none intact is refused (CheckpointError)."""
+    out = Path(cfg.out)
+    # what config.json's settings must agree with even for a run without the "settings" record (run_config)
+    for phase in steps.PHASES:
+        held = out / "checkpoints" / phase
+        if phase not in cfg.phases and held.is_dir() and any(p.name.isdigit() for p in held.iterdir()):
+            raise run_config.ConfigError(f"{out / 'config.json'}: field 'phase' is {cfg.phase!r}, but {held} holds "
+                                         f"checkpoints of phase {phase} (edited?)")
+    start, aside, warnings, best = {}, [], [], {}
+    for index, phase in enumerate(cfg.phases):
+        directory = out / "checkpoints" / phase
+        if not directory.is_dir():  # never started (and nothing created while checking)
+            start[phase] = 0
+            continue
+        survey = checkpoints.survey(directory, _abstract_state(phase, cfg, params)[1])
+        beyond = max({**survey.intact, **survey.damaged}, default=0)
+        if beyond > cfg.epochs(phase):
+            raise run_config.ConfigError(f"{out / 'config.json'}: field 'epochs_{phase}' is {cfg.epochs(phase)}, "
+                                         f"but {directory} holds epoch {beyond} (edited?)")
+        best[phase] = survey.best
+        start[phase] = max(survey.intact, default=0)
+        if not survey.damaged:
+            continue
+        which = "; ".join(f"{directory / str(e)} ({why})" for e, why in sorted(survey.damaged.items()))
+        previous = cfg.phases[index - 1] if index else None
+        if survey.intact:
+            then = f"resuming from {phase} epoch {start[phase]}, the newest intact checkpoint of the phase"
+        elif previous is not None and best.get(previous) is not None:
+            then = (f"resuming from {previous} epoch {best[previous]}, the best of phase {previous}: {phase} starts "
+                    "again at epoch 1")
+        else:
+            raise checkpoints.CheckpointError(f"no intact checkpoint to resume from in {directory}: damaged {which}")
+        aside += [(phase, e) for e in sorted(survey.damaged)]
+        warnings.append(f"damaged checkpoint {which}: set aside in {out / 'checkpoints' / 'damaged'}; {then}")
+    # a phase with progress in a later one is finished, even if its latest checkpoint was set aside: not re-run
+    for index, phase in enumerate(cfg.phases):
+        if any(start[later] for later in cfg.phases[index + 1:]):
+            start[phase] = cfg.epochs(phase)
+    return start, aside, warnings
+
+
+def _write_whole(path: Path, write) -> None:
+    """write(tmp) then rename over `path`: a failed write (a full disk) keeps the previous file, never half of one.
+    The temporary name keeps the suffix, from which cv2 picks the image format."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        if not tmp.is_file():  # cv2.imwrite reports a failed write only by returning False
+            raise OSError(f"cannot write {path} (is the disk full?)")
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(path)) if e.strerror else e
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _export(out: Path, params, model_cfg, class_names, cfg, source: dict) -> None:
+    """RUN/model for vitjax.load; replaced whole or kept (the store writes a temporary sibling first)."""
+    try:
+        with checkpoints.orbax_quiet():
+            segmenter.save(out / "model", params, model_cfg, class_names, cfg.resolution, source)
+    except store.CheckpointFormatError:
+        raise
+    except Exception as e:  # orbax/tensorstore raise ValueError and others for a failed write (a full disk)
+        raise checkpoints.CheckpointError(f"cannot write {out / 'model'}: {checkpoints.reason(e)}; the previous "
+                                          "model is kept") from None
+
+
+def train_phase(phase, phase_index, cfg, model_cfg, params, data, loader, place, log, kill_at, start: int):
+    """Run (or resume after epoch `start`) one phase; returns the best state's params (host arrays) and its
+    validation metrics.
 
     kill_at (tests only): SIGKILL this process before global step `kill_at` (counted over all phases).
     """
+    ck = checkpoints.PhaseCheckpoints(Path(cfg.out) / "checkpoints" / phase)
+    try:
+        result = _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, place, log, kill_at, start)
+    except BaseException:
+        with contextlib.suppress(checkpoints.CheckpointError):
+            ck.close()  # after a failed save orbax raises it again here: the first report is the one
+        raise
+    ck.close()
+    return result
+
+
+def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, place, log, kill_at, start):
     out = Path(cfg.out)
-    ck = checkpoints.PhaseCheckpoints(out / "checkpoints" / phase)
-    tx = steps.optimizer(phase, params, cfg.lr_head if phase == "head" else cfg.lr_finetune)
-    abstract = checkpoints.abstract(jax.eval_shape(lambda p: steps.init_state(p, tx), params))
-    start = ck.latest_epoch
-    state = ck.load(start, abstract) if start else steps.init_state(params, tx)
-    state = place.state(state)
+    tx, abstract = _abstract_state(phase, cfg, params)
+    epochs = cfg.epochs(phase)
+    if start < epochs:
+        state = place.state(ck.load(start, abstract) if start else steps.init_state(params, tx))
     step = steps.make_train_step(model_cfg, tx, phase)
     eval_step = steps.make_eval_step(model_cfg)
     patches = cfg.batch_size * (cfg.resolution // 8) ** 2
     n_steps = cfg.epoch_size // cfg.batch_size
-    epochs = cfg.epochs(phase)
     offset = sum(cfg.epochs(p) for p in cfg.phases[:phase_index]) * n_steps
     for epoch in range(start + 1, epochs + 1):
         bar = tqdm(total=n_steps, desc=f"{phase} {epoch}/{epochs}", unit="step", leave=False,
@@ -139,33 +249,52 @@ def train_phase(phase, phase_index, cfg, model_cfg, params, data, loader, place,
               f"{record['step_s'] * 1e3:.0f} ms/step", file=sys.stderr)
         log.append(record)
         ck.save(epoch, state, val["macc"])
-        plots.curves(log.records, out / "curves.png")
+        _write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
     best = ck.best_epoch
+    if best is None:
+        raise checkpoints.CheckpointError(f"{ck.directory} holds no checkpoint with its validation score")
     best_state = ck.load(best, abstract)
     best_metrics = next((r for r in log.records if r["phase"] == phase and r["epoch"] == best),
                         {"phase": phase, **ck.best_metrics()})  # metrics.jsonl lost: orbax's copy
-    ck.close()
     return jax.device_get(best_state["params"]), best_metrics
 
 
-def run(cfg: run_config.RunConfig, kill_at=None) -> dict:
+def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
+    """Train, validate, export and test the run in cfg.out (which the caller has locked). With `resumed`, the
+    run directory's state is checked whole before the first write (see the module docstring)."""
     out = Path(cfg.out)
     voc_dataset.check_resolution(cfg.resolution)
     class_names = voc_dataset.read_class_names(cfg.data)
+    if resumed:
+        path = out / "config.json"
+        saved = run_config.read(path)[1].get("model")
+        run_config.check_model_record(path, saved)
+        run_config.check_unchanged(path, cfg, saved)
+        if list(class_names) != list(saved["class_names"]):
+            raise run_config.ConfigError(f"--data {cfg.data} has the classes {list(class_names)}, but the run in "
+                                         f"{out} was trained on {list(saved['class_names'])}")
     data = {s: voc_dataset.load_split(cfg.data, s, len(class_names)) for s in ("train", "val", "test")}
-    params, model_cfg, source = initial_params(cfg, len(class_names))
+    check_labelled(data, cfg.resolution, f"--data {cfg.data}")
+    params, model_cfg, source = initial_params(cfg, len(class_names), warn=not resumed)
     info = {"model": {"vit": dataclasses.asdict(model_cfg.vit), "head": dataclasses.asdict(model_cfg.head),
-                      "class_names": class_names, "init": source},
+                      "class_names": class_names, "init": source, "settings": run_config.trained_with(cfg)},
             "versions": {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}}
-    if not (out / "config.json").exists():
+    if not resumed and ((out / "checkpoints").exists() or (out / "metrics.jsonl").exists()):
+        raise run_config.ConfigError(f"--out {out} holds the checkpoints or metrics of a run without its config.json; "
+                                     "choose another --out")
+    log = run_metrics.Metrics(out / "metrics.jsonl")
+    start, aside, warnings = {p: 0 for p in cfg.phases}, [], []
+    if resumed:
+        check_same_run(out / "config.json", saved, info["model"])
+        start, aside, warnings = resume_points(cfg, params)
+    # every check passed: from here on the run writes
+    for warning in log.warnings + warnings:
+        print(f"train.run: warning: {warning}", file=sys.stderr)
+    if not resumed:
         run_config.write(cfg, info)
-    log = Metrics(out / "metrics.jsonl")
-    done = {}
-    for p in cfg.phases:
-        ck = checkpoints.PhaseCheckpoints(out / "checkpoints" / p)
-        done[p] = ck.latest_epoch
-        ck.close()
-    log.keep_until(done)
+    for phase, epoch in aside:
+        checkpoints.set_aside(out / "checkpoints" / phase, epoch, out)
+    log.keep_until(start)
     place = steps.Placement.create(cfg.batch_size)
     if jax.device_count() > 1 and place.mesh is None:
         print(f"train.run: warning: {jax.device_count()} devices but --batch-size {cfg.batch_size} is not a "
@@ -173,28 +302,43 @@ def run(cfg: run_config.RunConfig, kill_at=None) -> dict:
     loader = loader_lib.Loader(cfg.workers)
     try:
         for index, phase in enumerate(cfg.phases):
-            params, best = train_phase(phase, index, cfg, model_cfg, params, data, loader, place, log, kill_at)
-            segmenter.save(out / "model", params, model_cfg, class_names, cfg.resolution,
-                           {"run": str(out), "phase": phase, "epoch": best["epoch"], "val_macc": best["val_macc"],
-                            "init": source})
+            params, best = train_phase(phase, index, cfg, model_cfg, params, data, loader, place, log, kill_at,
+                                       start[phase])
+            _export(out, params, model_cfg, class_names, cfg, {"run": str(out), "phase": phase, "epoch": best["epoch"],
+                                                               "val_macc": best["val_macc"], "init": source})
         test, shown = evaluate.evaluate(jax.device_put(params), model_cfg, data["test"], cfg.resolution, loader,
                                         place, cfg.batch_size, keep=6)
     finally:
         loader.close()
     test |= {"split": "test", "resolution": cfg.resolution, "phase": best["phase"], "epoch": best["epoch"]}
-    (out / "test_metrics.json").write_text(json.dumps(test, indent=2) + "\n")
-    plots.predictions(shown, out / "predictions.png")
-    plots.curves(log.records, out / "curves.png")
+    _write_whole(out / "test_metrics.json", lambda path: path.write_text(json.dumps(test, indent=2) + "\n"))
+    _write_whole(out / "predictions.png", lambda path: plots.predictions(shown, path))
+    _write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
     return test
+
+
+def _storage_message(e: OSError) -> str:
+    if e.filename and e.strerror:
+        return f"cannot write {e.filename}: {e.strerror}"
+    return str(e) or type(e).__name__
 
 
 def main(argv=None) -> int:
     args = run_config.parser(__doc__).parse_args(argv)
+    checkpoints.quiet_orbax_leftovers()
     try:
-        cfg = run_config.resolve(args)
-        test = run(cfg, args.kill_at_step)
-    except (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError) as e:
+        if args.resume and not Path(args.out).is_dir():
+            raise run_config.ConfigError(f"--resume: {Path(args.out) / 'config.json'} does not exist "
+                                         "(nothing to resume)")
+        # the lock comes first: the "already holds a run" check and everything after it see one process only
+        with run_lock.hold(args.out, create=not args.resume):
+            cfg = run_config.resolve(args)
+            test = run(cfg, args.kill_at_step, resumed=args.resume)
+    except REFUSED as e:
         print(f"train.run: error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    except OSError as e:  # storage: a full disk, a read-only or vanished directory
+        print(f"train.run: error: {_storage_message(e)}", file=sys.stderr)
         return EXIT_REFUSED
     print(f"test ({test['patches']} patches at {test['resolution']}, best {test['phase']} epoch {test['epoch']}): "
           f"mIoU {test['miou']:.4f} mAcc {test['macc']:.4f} F1 {test['f1']:.4f}")

@@ -3,7 +3,10 @@
 Each `RunConfig` field is spelled once, with its default (the paper's recipe) and its help text; `parser()` builds
 the flags from the fields, `PAPER` reads the defaults off them, and `PRESETS` only lists overrides, checked
 against the fields at import. `--preset cpu` changes only the defaults of flags not given explicitly. RUN/config.json
-is `dataclasses.asdict(RunConfig)` plus a record of the model and versions; `--resume` reads it back.
+is `dataclasses.asdict(RunConfig)` plus a record of the model and versions; `--resume` reads it back strictly
+(`read`: valid JSON, every field present with its type and an allowed value, nothing unknown; each problem is one
+line naming the field). Its "out" is where the run was created, kept for the record and for older code that reads
+the file: a resumed run lives where --out points now (the directory may have been moved or copied since).
 """
 
 from __future__ import annotations
@@ -11,9 +14,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import types
 import typing
 from pathlib import Path
+
+from vitjax.resolution import resolution_error
 
 _MISSING = dataclasses.MISSING
 
@@ -40,7 +46,7 @@ class ConfigError(ValueError):
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RunConfig:
     data: str = _setting(help="VOC-layout dataset directory", resumable=True)
-    out: str = _record(help="run directory")
+    out: str = _record(help="run directory (in config.json: where it was created)")
     init: str = _setting(help="backbone dir (python -m convert.dino_to_flax), a run dir, or random")
     blocks: int | None = _setting(None, help="keep the first N backbone blocks (default: all)")
     phase: str = _setting("both", choices=("head", "finetune", "both"),
@@ -131,8 +137,103 @@ def parser(doc: str) -> argparse.ArgumentParser:
     return p
 
 
+def _type_name(kinds) -> str:
+    return " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
+
+
+def _check_type(path: Path, name: str, value) -> None:
+    """A config.json value must have its field's type (an int where a float goes: other JSON writers spell 1.0 as 1)."""
+    hint = typing.get_type_hints(RunConfig)[name]
+    kinds = typing.get_args(hint) or (hint,)
+    ok = any(value is None if k is type(None) else
+             isinstance(value, (int, float) if k is float else k) and not isinstance(value, bool) for k in kinds)
+    if not ok:
+        raise ConfigError(f"{path}: field {name!r} is {value!r}, not {_type_name(kinds)} (edited?)")
+    choices = FIELDS[name].metadata.get("choices") or (tuple(PRESETS) if name == "preset" else None)
+    if choices and value is not None and value not in choices:
+        raise ConfigError(f"{path}: field {name!r} is {value!r}, not one of {', '.join(map(repr, choices))}")
+
+
+def check_model_record(path, record) -> None:
+    """The "model" record of config.json that train.run's --resume compares with the dataset (its class names) and
+    with the model the settings give (architecture, init): present and of the right shape, or refused naming it."""
+    if not isinstance(record, dict):
+        raise ConfigError(f"{path}: field 'model' is missing or not an object (edited?)")
+    names = record.get("class_names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise ConfigError(f"{path}: field 'model.class_names' is {names!r}, not a list of class names (edited?)")
+    for key, kind in (("vit", dict), ("head", dict), ("init", str)):
+        if not isinstance(record.get(key), kind):
+            raise ConfigError(f"{path}: field 'model.{key}' is {record.get(key)!r}, not {kind.__name__} (edited?)")
+
+
+def trained_with(cfg: RunConfig) -> dict:
+    """The settings that shape a run's results: all but those --resume may change (data, workers). train.run keeps
+    them in config.json's "model" record too ("settings"), the copy an edit of the settings does not touch."""
+    return {name: getattr(cfg, name) for name in SETTINGS if name not in RESUMABLE}
+
+
+def check_unchanged(path, cfg: RunConfig, record: dict) -> None:
+    """--resume continues a run as it was started: a setting that differs from the record is refused, named."""
+    recorded = record.get("settings")
+    if recorded is None:
+        return  # a run from before the record: only its model (architecture, classes) can be compared
+    if not isinstance(recorded, dict):
+        raise ConfigError(f"{path}: field 'model.settings' is {recorded!r}, not an object (edited?)")
+    for name, value in trained_with(cfg).items():
+        if name not in recorded or recorded[name] != value:
+            raise ConfigError(f"{path}: field {name!r} is {value!r}, but the run was started with "
+                              f"{recorded.get(name)!r} (edited? --resume continues a run as it was started)")
+
+
+def read(path) -> tuple[dict, dict]:
+    """RUN/config.json -> (settings by field name, the info record {"model", "versions"}), checked strictly.
+
+    Refused, naming the field: unreadable, not JSON (e.g. truncated), not an object, an unknown or a missing field,
+    a value of the wrong type or outside its choices. The info record is checked by its user (check_model_record)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not valid JSON (not UTF-8 text; damaged?)") from None
+    try:
+        saved = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON (truncated or edited?): {e.msg} at line {e.lineno} "
+                          f"column {e.colno}") from None
+    if not isinstance(saved, dict):
+        raise ConfigError(f"{path} is not a JSON object of settings (edited?)")
+    unknown = [k for k in saved if k not in FIELDS and k not in INFO_KEYS]
+    if unknown:
+        raise ConfigError(f"{path}: unknown field {unknown[0]!r} (edited? the fields are {', '.join(FIELDS)})")
+    missing = [k for k in FIELDS if k not in saved]
+    if missing:
+        raise ConfigError(f"{path}: field {missing[0]!r} is missing (edited?)")
+    for name in FIELDS:
+        _check_type(path, name, saved[name])
+    return {k: saved[k] for k in FIELDS}, {k: saved[k] for k in INFO_KEYS if k in saved}
+
+
+def check(cfg: RunConfig, spell=flag) -> None:
+    """The values a run needs; `spell(name)` names a setting in the message (a flag, or a config.json field)."""
+    for name in ("epochs_head", "epochs_finetune"):
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"{spell(name)} must be >= 0")
+    if any(cfg.epochs(p) == 0 for p in cfg.phases):
+        raise ConfigError(f"{spell('phase')} {cfg.phase} needs at least one epoch per phase")
+    if cfg.epoch_size < cfg.batch_size or cfg.batch_size < 1:
+        raise ConfigError(f"{spell('epoch_size')} {cfg.epoch_size} must be >= {spell('batch_size')} {cfg.batch_size} "
+                          ">= 1")
+    if cfg.blocks is not None and not 1 <= cfg.blocks <= 12:
+        raise ConfigError(f"{spell('blocks')} must be 1..12, got {cfg.blocks}")
+
+
 def resolve(args: argparse.Namespace) -> RunConfig:
-    """Flags -> RunConfig: from config.json with --resume, else explicit flags > preset > paper defaults."""
+    """Flags -> RunConfig: from config.json with --resume, else explicit flags > preset > paper defaults.
+
+    A resumed run's `out` is --out as given, not config.json's "out" (where the run was created)."""
     out = Path(args.out)
     given = {k: v for k, v in vars(args).items() if v is not None and k in SETTINGS + ("preset",)}
     if args.resume:
@@ -142,28 +243,33 @@ def resolve(args: argparse.Namespace) -> RunConfig:
         extra = sorted(set(given) - set(RESUMABLE))
         if extra:
             raise ConfigError(f"--resume takes its settings from {path}; do not pass {', '.join(map(flag, extra))}")
-        saved = {k: v for k, v in json.loads(path.read_text()).items() if k not in INFO_KEYS}
-        saved |= {k: given[k] for k in RESUMABLE if k in given}
-        return RunConfig(**saved)
+        saved, _ = read(path)
+        cfg = RunConfig(**saved | {k: given[k] for k in RESUMABLE if k in given} | {"out": str(out)})
+        try:
+            check(cfg, spell=lambda name: f"field {name!r}")
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e} (edited?)") from None
+        message = resolution_error(cfg.resolution, f"{path}: field 'resolution'")
+        if message:
+            raise ConfigError(message)
+        return cfg
     if (out / "config.json").exists():
         raise ConfigError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
     if any(name not in given for name in REQUIRED):
         raise ConfigError(f"{' and '.join(map(flag, REQUIRED))} are required (or --resume with an existing --out)")
     cfg = RunConfig(out=str(out), **dict(PAPER) | PRESETS.get(args.preset, {}) | given)
-    for name in ("epochs_head", "epochs_finetune"):
-        if getattr(cfg, name) < 0:
-            raise ConfigError(f"{flag(name)} must be >= 0")
-    if any(cfg.epochs(p) == 0 for p in cfg.phases):
-        raise ConfigError(f"--phase {cfg.phase} needs at least one epoch per phase")
-    if cfg.epoch_size < cfg.batch_size or cfg.batch_size < 1:
-        raise ConfigError(f"--epoch-size {cfg.epoch_size} must be >= --batch-size {cfg.batch_size} >= 1")
-    if cfg.blocks is not None and not 1 <= cfg.blocks <= 12:
-        raise ConfigError(f"--blocks must be 1..12, got {cfg.blocks}")
+    check(cfg)
     return cfg
 
 
 def write(cfg: RunConfig, info: dict) -> None:
-    """RUN/config.json: the settings, plus `info` ({"model": ..., "versions": ...}) for the record."""
+    """RUN/config.json: the settings, plus `info` ({"model": ..., "versions": ...}) for the record. Written to a
+    temporary sibling and renamed, so a failed write (a full disk) leaves no half file."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_json() | info, indent=2) + "\n")
+    path, tmp = out / "config.json", out / ".config.json.tmp"
+    try:
+        tmp.write_text(json.dumps(cfg.to_json() | info, indent=2) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
