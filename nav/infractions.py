@@ -2,26 +2,39 @@
 
     track = Track.from_map("sim/maps/vitjax_loop.yaml")
     s, u = track.project(x, z)             # arclength along the loop (m), lateral offset from the road axis
-    x, z, a = track.lane_pose(s, +1)       # right-lane centre pose, driving the outer (+1) or inner (-1) loop
+    x, z, a = track.lane_pose(s, +1)       # painted right-lane centre pose, outer (+1) or inner (-1) loop
+    line = track.centre_line(+1)           # that lane centre as a closed polyline with headings, curvature
     minor = MinorDetector(track, +1, allow_yellow=False); event = minor.update(t, x, z, angle)
     major = MajorDetector(contact_is_minor=False); reason = major.update(t, info, progress)
 
 Geometry (map files of sim/maps): every road tile is written KIND/D with D the heading (N/E/S/W) of a
 robot driving it counter-clockwise = the outer loop; x grows with the tile column, z with the row, heading
-a points along (cos a, -sin a). For progress and recovery poses the road axis is a closed polyline:
-straight tiles through the tile centre, curves as quarter circles of radius 0.5 tile around the corner
-shared by the entry and exit edges; the outer loop drives at u = +0.2 tile (0.117 m, right of the axis),
-the inner one at -0.2 (the simulator's lane curves bulge a little in curves; recovery snaps onto them).
+a points along (cos a, -sin a). For progress the road axis is a closed polyline: straight tiles through
+the tile centre, curves as quarter circles of radius 0.5 tile around the corner shared by the entry and
+exit edges.
 
-Painted lines, measured on gym-duckietown's 'photos' tile textures (labelpass.tile_classes, 512 px per
-tile; what the camera and the labels see): straight tiles have the white tape at 0.912..1.0 of the width
-(middle 0.456 tile from the axis) and the yellow dashes on the axis. Curves bulge outward: around the
-corner, the middles of the yellow, outer-white and inner-white lines lie at the radii of CURVE_LINES
-(tile units, by angle from the nearer tile edge; symmetric about 45 degrees). A footprint CROSSES a line
-when a corner of the 0.13 x 0.18 m body (true width, not the simulator's 0.15 m collision buffer; the
-geometric centre is 0.024 m behind the axle point) passes the middle of the painted line, i.e. a wheel
-is on it. A corner on a tile that is not the robot's road (off the road, or another stretch of it across
-a hairpin) has crossed the white line.
+Painted lines, measured on a 4096x3072 top-down render of both maps (gym-duckietown's 'photos' textures;
+what the camera and the labels see; runs/harness/measure_lines.py, 1.4 mm per pixel, medians over the 10
++ 14 straight and 8 + 4 curve tiles). Straight tiles (STRAIGHT_LINES): the yellow dashes are not on the
+tile axis but 0.013 tile (7.6 mm) right of it (of the outer direction), the white middles at +0.457 and
+-0.463, so the outer lane is 0.444 tile wide and the inner one 0.476. Curves bulge outward: the middles of
+the yellow and far-white lines and the near white (its lane-side edge minus half the 0.078-tile tape) lie at
+the radii of CURVE_LINES around the corner, by angle from the outer direction's entry edge. gym-duckietown's
+curve_right texture is curve_left's rotated, not mirrored, so a right curve has the left curve's radii at
+90 degrees minus the angle; its yellow meets the straights' with a 1.4 cm step.
+
+Lane centre (the reference for recovery poses and the privileged driver): the middle between the middles of
+the yellow and the white line of that lane, smoothed over +-10 cm to spread the steps between tile textures
+(within 5 mm of the exact middle, 8 mm next to curve_right's step). It is not the simulator's lane curve
+(get_lane_pos2's Bezier curves, at +-0.2 tile on straights): that one lies 2.0 cm (outer lane) and 1.5 cm
+(inner) towards the yellow on straights, up to 4.5 cm on the outside of curve_left tiles and 7 cm on the
+outside of curve_right ones, whose Bezier control points are not symmetric (measured with set_pose;
+tests/test_privileged.py).
+
+A footprint CROSSES a line when a corner of the 0.13 x 0.18 m body (true width, not the simulator's 0.15 m
+collision buffer; the geometric centre is 0.024 m behind the axle point) passes the middle of the painted
+line, i.e. a wheel is on it. A corner on a tile that is not the robot's road (off the road, or another
+stretch of it across a hairpin) has crossed the white line.
 """
 from __future__ import annotations
 
@@ -32,16 +45,20 @@ import numpy as np
 import yaml
 
 HEADINGS = {"N": (0, -1), "E": (1, 0), "S": (0, 1), "W": (-1, 0)}  # (dx, dz) in tile units
-LANE_OFFSET = 0.2  # lane centre from the road axis, tiles (gym-duckietown's Bezier curves)
-STRAIGHT_WHITE = 0.456  # middle of the white tape from the road axis, tiles
-# Radii (tiles) of the middles of the painted lines around a curve's corner at 0, 5, .., 45 degrees from
-# the nearer edge (median radius of the texture's line texels in a 5-degree wedge; inner white: its outer
-# edge, 95th percentile, minus half the 0.044-tile tape width).
-CURVE_THETA = np.arange(0.0, 46.0, 5.0)
+# Straight tiles: line middles, tiles from the tile axis, + = right of the outer driving direction.
+STRAIGHT_LINES = {"yellow": 0.013, "white_right": 0.457, "white_left": -0.463}
+# curve_left tiles: radii (tiles) around the corner at 0, 5, .., 90 degrees from the entry edge (median over
+# the tiles of the line texels' middle on each ray, smoothed over +-3 degrees; yellow across dash gaps
+# interpolated). white_in: the near white's lane-side edge minus half the tape width (it is a corner
+# triangle, its middle is cut off by the tile edges).
+CURVE_PHI = np.arange(0.0, 91.0, 5.0)
 CURVE_LINES = {
-    "yellow": np.array([0.510, 0.513, 0.516, 0.521, 0.533, 0.545, 0.557, 0.569, 0.579, 0.586]),
-    "white_out": np.array([0.949, 0.953, 0.962, 0.980, 1.003, 1.016, 1.033, 1.059, 1.087, 1.090]),
-    "white_in": np.array([0.084, 0.079, 0.072, 0.067, 0.063, 0.060, 0.057, 0.057, 0.056, 0.055]),
+    "yellow": np.array([0.511, 0.511, 0.512, 0.514, 0.529, 0.534, 0.556, 0.566, 0.575, 0.584,
+                        0.581, 0.573, 0.558, 0.550, 0.541, 0.524, 0.518, 0.516, 0.516]),
+    "white_out": np.array([0.947, 0.951, 0.962, 0.979, 1.002, 1.017, 1.033, 1.056, 1.091, 1.089,
+                           1.087, 1.058, 1.030, 1.012, 1.002, 0.979, 0.961, 0.953, 0.951]),
+    "white_in": np.array([0.060, 0.065, 0.059, 0.052, 0.048, 0.045, 0.042, 0.041, 0.040, 0.040,
+                          0.040, 0.040, 0.041, 0.044, 0.046, 0.049, 0.054, 0.055, 0.054]),
 }
 ROBOT_WIDTH, ROBOT_LENGTH = 0.13, 0.18
 CENTRE_AHEAD = 0.066 - ROBOT_LENGTH / 2  # geometric centre relative to the axle point cur_pos (m)
@@ -72,6 +89,7 @@ class Track:
     tile_size: float
     grid: tuple  # (width, height) in tiles
     cells: dict = dataclasses.field(default_factory=dict)  # (i, j) -> (index in tiles, turn, d_in, d_out)
+    _cache: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)  # lane centres
 
     @classmethod
     def from_map(cls, path: str, per_tile: int = 24) -> "Track":
@@ -146,15 +164,110 @@ class Track:
         return float(cum[k] + t[k] * lengths[k]), u
 
     def lane_pose(self, s: float, direction: int) -> tuple[float, float, float]:
-        """Lane-centre pose (x, z, angle) at arclength s; direction +1 = outer loop, -1 = inner loop."""
+        """Painted lane-centre pose (x, z, angle) at axis arclength s; direction +1 = outer, -1 = inner."""
         a, b, lengths, cum = self._segments
         s = s % self.length
         k = int(np.searchsorted(cum, s, side="right") - 1)
-        tangent = (b[k] - a[k]) / lengths[k]
-        q = a[k] + (s - cum[k]) * tangent
-        q = q + direction * LANE_OFFSET * self.tile_size * np.array(_right(tangent))
-        d = direction * tangent
+        f = (s - cum[k]) / lengths[k]
+        c = self._centre_offsets(direction)
+        n = len(self.points)
+        q = (1 - f) * c[k] + f * c[(k + 1) % n]
+        d = direction * (c[(k + 1) % n] - c[k])
         return float(q[0]), float(q[1]), heading_angle(d[0], d[1])
+
+    def centre_line(self, direction: int) -> dict:
+        """The painted lane centre of `direction` as a closed polyline in driving order: {'points' (n, 2) m,
+        's_axis' (n,) axis arclength of each point, 'heading' (n,) rad of the segment leaving it,
+        'curvature' (n,) 1/m (+ = turning left; raw, vertex by vertex: smooth it before steering with it),
+        'arc' (n,) arclength along this line, 'length'}."""
+        key = ("line", direction)
+        if key not in self._cache:
+            c = self._centre_offsets(direction)
+            cum = self._segments[3]
+            if direction < 0:  # driving order: the inner loop runs the vertices backwards
+                c, cum = c[::-1], cum[::-1]
+            seg = np.roll(c, -1, axis=0) - c
+            seglen = np.linalg.norm(seg, axis=1)
+            heading = np.arctan2(-seg[:, 1], seg[:, 0])
+            turn = (heading - np.roll(heading, 1) + math.pi) % (2 * math.pi) - math.pi  # at each vertex
+            curvature = turn / (0.5 * (seglen + np.roll(seglen, 1)))
+            self._cache[key] = {"points": c, "s_axis": cum, "heading": heading, "curvature": curvature,
+                                "arc": np.concatenate([[0.0], np.cumsum(seglen)[:-1]]),
+                                "length": float(seglen.sum())}
+        return self._cache[key]
+
+    def _lines(self, index: int, p: np.ndarray):
+        """Line middles at the point p (tiles) of the k-th road tile as offsets (tiles) from the road axis,
+        + = right of the outer direction: (u of p, yellow, white_right, white_left)."""
+        cx, cz, turn = self.tiles[index]
+        _, _, d_in, d_out = self.cells[(cx, cz)]
+        c = np.array([cx, cz]) + 0.5
+        if turn == "straight":
+            return (float(np.dot(p - c, _right(d_in))), STRAIGHT_LINES["yellow"],
+                    STRAIGHT_LINES["white_right"], STRAIGHT_LINES["white_left"])
+        o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)  # the corner the road turns around
+        v = p - o
+        phi = math.degrees(math.atan2(abs(np.dot(v, d_in)), abs(np.dot(v, d_out))))  # 0 at entry edge
+        r = float(np.hypot(*v))
+        if turn == "left":  # right of the outer direction = outward
+            ry, ro, ri = (float(np.interp(phi, CURVE_PHI, CURVE_LINES[n])) for n in
+                          ("yellow", "white_out", "white_in"))
+            return r - 0.5, ry - 0.5, ro - 0.5, ri - 0.5
+        # curve_right's texture is curve_left's turned by 90 degrees: its angles run the other way round
+        ry, ro, ri = (float(np.interp(90.0 - phi, CURVE_PHI, CURVE_LINES[n])) for n in
+                      ("yellow", "white_out", "white_in"))
+        return 0.5 - r, 0.5 - ry, 0.5 - ri, 0.5 - ro
+
+    def _centre_offsets(self, direction: int) -> np.ndarray:
+        """(n, 2) painted lane-centre points beside each axis vertex (outer-loop order)."""
+        key = ("centre", direction)
+        if key not in self._cache:
+            per_tile = len(self.points) // len(self.tiles)
+            pts = self.points / self.tile_size
+            offsets, normals = [], []
+            for k, q in enumerate(pts):
+                index = k // per_tile
+                cx, cz, turn = self.tiles[index]
+                _, _, d_in, d_out = self.cells[(cx, cz)]
+                if turn == "straight":
+                    normal = np.array(_right(d_in), float)
+                else:  # radial: outward for a left turn, inward for a right one
+                    o = np.array([cx, cz]) + 0.5 - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)
+                    normal = (q - o) / np.linalg.norm(q - o) * (1 if turn == "left" else -1)
+                # step a hair into the tile: vertex 0 of a tile lies on its entry edge
+                _, yellow, right, left = self._lines(index, q + 1e-6 * np.array(d_in))
+                offsets.append((yellow + (right if direction > 0 else left)) / 2)
+                normals.append(normal)
+            # The paint steps by up to 1 cm where two tile textures meet (curve_right's yellow, a curve's
+            # whites): a Hann window over +-4 vertices (+-10 cm) spreads a step into a ~5 degree bend
+            # instead of a kink, at the cost of <= 5 mm from the exact middle next to the step.
+            window = np.hanning(11)[1:-1]
+            o = np.array(offsets)
+            o = sum(w * np.roll(o, k - 4) for k, w in enumerate(window / window.sum()))
+            self._cache[key] = (pts + o[:, None] * np.array(normals)) * self.tile_size
+        return self._cache[key]
+
+    def painted_lines(self) -> dict:
+        """The modelled line middles, for drawing: {'yellow' | 'white_right' | 'white_left': [(m, 2) array
+        in metres per road tile]} (right / left of the outer direction)."""
+        out = {"yellow": [], "white_right": [], "white_left": []}
+        for cx, cz, turn in self.tiles:
+            _, _, d_in, d_out = self.cells[(cx, cz)]
+            c = np.array([cx, cz]) + 0.5
+            if turn == "straight":
+                t = np.linspace(-0.5, 0.5, 2)[:, None] * np.array(d_in)
+                for name in out:
+                    out[name].append((c + t + STRAIGHT_LINES[name] * np.array(_right(d_in))) * self.tile_size)
+                continue
+            o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)
+            phi = np.radians(np.arange(0.0, 90.5, 1.0))
+            rays = np.cos(phi)[:, None] * -np.array(d_out) + np.sin(phi)[:, None] * np.array(d_in)
+            radii = {n: np.interp(np.degrees(phi) if turn == "left" else 90.0 - np.degrees(phi), CURVE_PHI,
+                                  CURVE_LINES[n]) for n in CURVE_LINES}
+            right, left = ("white_out", "white_in") if turn == "left" else ("white_in", "white_out")
+            for name, key in (("yellow", "yellow"), ("white_right", right), ("white_left", left)):
+                out[name].append((o + radii[key][:, None] * rays) * self.tile_size)
+        return out
 
     def road_coords(self, x: float, z: float, home=None):
         """Painted-line frame of the tile under (x, z): (u, white_right, white_left) in metres, u = signed
@@ -164,29 +277,14 @@ class Track:
         cell = (int(x // self.tile_size), int(z // self.tile_size))
         if cell not in self.cells:
             return None
-        k, turn, d_in, d_out = self.cells[cell]
+        k = self.cells[cell][0]
         if home is not None and home in self.cells:
             gap = abs(k - self.cells[home][0])
             if min(gap, len(self.tiles) - gap) > 1:
                 return None
-        p = np.array([x, z]) / self.tile_size
-        c = np.array(cell) + 0.5
-        if turn == "straight":
-            u, right, left = float(np.dot(p - c, _right(d_in))), STRAIGHT_WHITE, -STRAIGHT_WHITE
-        else:
-            o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)  # the corner the road turns around
-            v = p - o
-            phi = math.degrees(math.atan2(abs(np.dot(v, d_in)), abs(np.dot(v, d_out))))  # 0 at entry edge
-            theta = min(phi, 90.0 - phi)
-            r = float(np.hypot(*v))
-            ry, ro, ri = (float(np.interp(theta, CURVE_THETA, CURVE_LINES[n])) for n in
-                          ("yellow", "white_out", "white_in"))
-            if turn == "left":  # right of the outer direction = outward
-                u, right, left = r - ry, ro - ry, ri - ry
-            else:
-                u, right, left = ry - r, ry - ri, ry - ro
+        u, yellow, right, left = self._lines(k, np.array([x, z]) / self.tile_size)
         t = self.tile_size
-        return u * t, right * t, left * t
+        return (u - yellow) * t, (right - yellow) * t, (left - yellow) * t
 
 
 class Progress:
@@ -252,6 +350,11 @@ class MinorDetector:
         if self.open is not None and m > self.hysteresis:
             self.open = None
         return None
+
+    def end(self) -> None:
+        """Close the open excursion as it stands (a lap ends): a corner still over the line starts a new
+        one, and is counted, at the next update."""
+        self.open = None
 
     def cancel(self) -> None:
         """The open excursion became a major infraction: it is not also a minor one."""

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from nav import duckiebot_cli  # light: the SDK loads only when a robot is the source
+from vitjax.execution import DRIVING_DTYPES, driving_dtype
 
 
 def main(argv=None) -> int:
@@ -31,8 +32,9 @@ def main(argv=None) -> int:
     parser.add_argument("--task", choices=("lane", "obstacles"), default="lane")
     parser.add_argument("--resolution", type=int, default=None, help="network input R (default: training R)")
     parser.add_argument("--form", choices=("proportional", "integrating"), default="proportional")
-    parser.add_argument("--compute-dtype", choices=("bfloat16",), default=None,
-                        help="ViT matmuls in bf16 with f32 accumulation (faster on CPUs with AVX512-BF16/AMX)")
+    parser.add_argument("--compute-dtype", choices=DRIVING_DTYPES, default="auto",
+                        help="ViT matmuls: bfloat16 (f32 accumulation) or float32; auto (default): bf16 on a GPU/TPU "
+                             "or a CPU with AVX512-BF16/AMX, else float32")
     parser.add_argument("--rate", type=float, default=15.0, help="loop rate in Hz")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
                 check_writable(path, flag)  # before the model loads and the camera opens
         model = vitjax.load(args.run)
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
-                                  compute_dtype=args.compute_dtype)
+                                  compute_dtype=driving_dtype(args.compute_dtype))
         if args.source.startswith("duckiebot:"):
             source = duckiebot_cli.open_link(args.source, args, log)
         else:

@@ -29,11 +29,6 @@ RESULTS = Path(__file__).resolve().parent
 README = RESULTS.parent / "README.md"
 MARKER = re.compile(r"<!-- results:(?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /results:(?P=name) -->", re.S)
 
-# The closed-loop table's rows, in order: results/closed_loop/<file>.json and the driver's name in the table
-# (which run directory is "the CPU preset" is not something the JSON can know).
-CLOSED_LOOP_ROWS = (("lane_vit3_128", "ViT 3 blocks (CPU preset)"), ("lane_vit3_240", "ViT 3 blocks (CPU preset)"),
-                    ("lane_vit3_480", "ViT 3 blocks (CPU preset)"), ("lane_hsv_480", "HSV baseline (dt-core ranges)"))
-OBSTACLES = ("obstacles_vit3_240", "CPU preset")
 ISA_NAMES = {"avx512_bf16": "AVX512-BF16", "amx_bf16": "AMX"}  # what decides the bf16 speed-up
 WIDTH = 115  # the README's prose line length; table rows are never wrapped
 
@@ -137,6 +132,11 @@ def _paper_loop(paper: dict, model: str, resolution: int) -> str:
     return "-"
 
 
+def _paper_obstacles(paper: dict, model: str, resolution: int) -> str:
+    p = next((p for p in paper["table_iii"] if model.startswith(p["model"]) and p["resolution"] == resolution), None)
+    return f"{p['minor']} / {p['major']}" if p else "-"
+
+
 def _loop_cell(run: dict, max_seconds: float) -> str:
     counts = f"{run['minor']} / {run['major']}"
     if run.get("completed") is not None and run["completed"] < run["target"]:
@@ -145,39 +145,71 @@ def _loop_cell(run: dict, max_seconds: float) -> str:
     return counts
 
 
+# Row order within a table: the yardstick first, then the learned drivers, then the classical baselines.
+DRIVER_ORDER = ("privileged", "vit-", "dt-core", "dt-core-agent", "hsv")
+BASELINE_NAMES = {"dt-core": "dt-core lane follower", "dt-core-agent": "dt-core lane follower, agent.yaml"}
+
+
+def _driver(name: str, rec: dict) -> tuple[tuple, str]:
+    """(sort key, the driver's name in the table) of one closed-loop record; a ResultsError names a file that
+    lacks what the table needs."""
+    try:
+        model, res = rec["model"], rec["resolution"]
+        for r in rec["runs"]:
+            _ = r["direction"], r["minor"], r["major"], r["target"]
+        _ = rec["scene"], rec["map"], rec["max_seconds"]
+    except (KeyError, TypeError) as e:
+        raise ResultsError(f"results/{name} lacks {e} (write it with python -m nav.evaluate --json)") from None
+    if model.startswith("privileged"):
+        offset = rec.get("offset_m") or 0.0
+        return (0, offset != 0, -offset), "privileged (true pose)" + (f", {offset * 100:+.0f} cm" if offset else "")
+    if model.startswith("vit-"):
+        dtype = rec.get("compute_dtype") or "float32"
+        label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
+        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or ""), label
+    rank = next((i for i, prefix in enumerate(DRIVER_ORDER) if model == prefix or model.startswith(prefix + " ")),
+                len(DRIVER_ORDER))
+    return (rank, model), BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
+
+
+TABLES = {"lane": ("Table II, lane following", _paper_loop, "paper (Table II) outer, inner"),
+          "obstacles": ("Table III, obstacle avoidance", _paper_obstacles, "paper (Table III)")}
+
+
 def closed_loop(results: Path) -> str:
+    """Tables II (lane scene) and III (obstacles): one row per results/closed_loop/*.json, every file shown."""
     folder = results / "closed_loop"
-    known = {name for name, _ in CLOSED_LOOP_ROWS} | {OBSTACLES[0]}
-    extra = sorted(p.stem for p in folder.glob("*.json") if p.stem not in known)
-    if extra:
-        raise ResultsError(f"{folder}/{extra[0]}.json is not in the README's closed-loop table "
-                           "(add it to results/render.py CLOSED_LOOP_ROWS)")
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise ResultsError(f"{folder} has no results")
     paper = load(results, "paper.json")
-    lines = ["| driver | input | outer (2 laps) | inner (3 laps) | policy ms / hold | paper (Table II, ViT-3 / HSV) |",
-             "|---|---|---|---|---|---|"]
-    records = {}
-    for name, label in CLOSED_LOOP_ROWS:
-        rec = records[f"closed_loop/{name}.json"] = load(results, f"closed_loop/{name}.json")
-        runs = {r["direction"]: r for r in rec["runs"]}
-        ms = [r["policy_s"] * 1e3 for r in rec["runs"] if r.get("policy_s") is not None]
-        hold = [r["hold_frames"] for r in rec["runs"] if r.get("hold_frames") is not None]
-        timing = f"{span(min(ms), max(ms), '.0f')} / {span(min(hold), max(hold), '.0f')}" if ms and hold else "-"
-        cells = [_loop_cell(runs[d], rec["max_seconds"]) if d in runs else "-" for d in ("outer", "inner")]
-        lines.append(f"| {label} | {rec['resolution']} | {cells[0]} | {cells[1]} | {timing} | "
-                     f"{_paper_loop(paper, rec['model'], rec['resolution'])} |")
-    name, label = OBSTACLES
-    rec = records[f"closed_loop/{name}.json"] = load(results, f"closed_loop/{name}.json")
-    runs = {r["direction"]: r for r in rec["runs"]}
-    laps = " + ".join(f"{runs[d]['target']} {d}" for d in ("outer", "inner") if d in runs)
-    counts = " and ".join(f"{runs[d]['minor']} / {runs[d]['major']}" for d in ("outer", "inner") if d in runs)
-    model = rec["model"].upper().replace("VIT", "ViT")
-    p3 = next((p for p in paper["table_iii"] if rec["model"].startswith(p["model"])
-               and p["resolution"] == rec["resolution"]), None)
-    theirs = f" (paper Table III, {model} {p3['resolution']}p: {p3['minor']} / {p3['major']})" if p3 else ""
-    lap_word = "lap" if all(r["target"] == 1 for r in runs.values()) else "laps"
-    lines += ["", f"Obstacles (`--scene obstacles`, {laps} {lap_word}, {model} {label} at {rec['resolution']}): "
-                  f"{counts}{theirs}. " + origin(records)]
-    return "\n".join(lines)
+    records = {f"closed_loop/{p.name}": load(results, f"closed_loop/{p.name}") for p in files}
+    rows: dict[str, list] = {}
+    for name, rec in records.items():
+        key, label = _driver(name, rec)
+        if rec["scene"] not in TABLES:
+            raise ResultsError(f"results/{name}: scene {rec['scene']!r} has no table (known: {', '.join(TABLES)})")
+        rows.setdefault(rec["scene"], []).append((key, rec["map"], label, rec))
+    lines = []
+    for scene, (title, theirs, paper_head) in TABLES.items():
+        if scene not in rows:
+            continue
+        lines += ([""] if lines else []) + [
+            f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses:", "",
+            f"| driver | input | map | outer | inner | total | policy ms / hold | {paper_head} |",
+            "|---|---|---|---|---|---|---|---|"]
+        for key, map_name, label, rec in sorted(rows[scene], key=lambda r: (r[0], r[1])):
+            runs = {r["direction"]: r for r in rec["runs"]}
+            ms = [r["policy_s"] * 1e3 for r in rec["runs"] if r.get("policy_s") is not None]
+            hold = [r["hold_frames"] for r in rec["runs"] if r.get("hold_frames") is not None]
+            timing = f"{span(min(ms), max(ms), '.0f')} / {span(min(hold), max(hold), '.0f')}" if ms and hold else "-"
+            cells = [f"{_loop_cell(runs[d], rec['max_seconds'])} ({runs[d]['target']})" if d in runs else "-"
+                     for d in ("outer", "inner")]
+            total = f"{sum(r['minor'] for r in rec['runs'])} / {sum(r['major'] for r in rec['runs'])}"
+            res = "-" if rec["resolution"] is None else rec["resolution"]
+            lines.append(f"| {label} | {res} | {map_name} | {cells[0]} | {cells[1]} | {total} | {timing} | "
+                         f"{theirs(paper, rec['model'], rec['resolution'])} |")
+    return "\n".join(lines + ["", origin(records)])
 
 
 def _bench_rows(results: Path):

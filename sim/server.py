@@ -16,7 +16,7 @@ Commands ({"cmd": ..., args}; replies carry "frame" (H, W, 3) uint8 RGB and/or "
     sample_pose seed, max_offset (m), max_heading (rad)                    -> frame, info
     labels                                                                 -> labels
     render    segment (bool): the simulator's own segment render (debug)   -> frame
-    top_down                                                               -> frame (whole map)
+    top_down  width, height (optional; default 800x600)                   -> frame (whole map)
     objects / set_object index, visible, x, z, angle                       -> objects
     meta      map, tiles, objects, camera model (height, tilt, fov) now    -> meta
     close
@@ -70,6 +70,7 @@ class Sim:
                                  frame_rate=float(frame_rate), distortion=False)
         self.labeller = labelpass.LabelRenderer(self.env)
         self.done_code = "in-progress"
+        self.top_down_buffers = {}  # (width, height) -> (multi fbo, final fbo, image array)
 
     # ---- poses -------------------------------------------------------------------------------------
     def _place(self, x, z, angle):
@@ -134,6 +135,8 @@ class Sim:
         return [{"index": k, "kind": o.kind, "cls": class_of_kind(o.kind), "x": float(o.pos[0]),
                  "z": float(o.pos[2]), "angle": float(o.angle), "visible": bool(o.visible),
                  "height": float(o.scale * o.max_coords[1]),
+                 # the collision box the simulator tests the robot against (x, z corners, m)
+                 "corners": [[float(c[0]), float(c[-1])] for c in o.obj_corners],
                  "static": bool(o.static)} for k, o in enumerate(self.env.objects)]
 
     def meta(self):
@@ -186,8 +189,19 @@ class Sim:
         if cmd == "top_down":
             from gym_duckietown import simulator as S
 
-            img = env._render_img(S.WINDOW_WIDTH, S.WINDOW_HEIGHT, env.multi_fbo_human,
-                                  env.final_fbo_human, env.img_array_human, top_down=True)
+            w, h = int(a.get("width") or S.WINDOW_WIDTH), int(a.get("height") or S.WINDOW_HEIGHT)
+            if (w, h) == (S.WINDOW_WIDTH, S.WINDOW_HEIGHT):
+                buffers = env.multi_fbo_human, env.final_fbo_human, env.img_array_human
+            else:  # a sharper view (close-ups of infractions): our own buffers of that size, kept
+                if not (16 <= w <= 4096 and 16 <= h <= 4096):
+                    raise ValueError(f"bad top_down size {w}x{h}: each side must be 16..4096")
+                if (w, h) not in self.top_down_buffers:
+                    from gym_duckietown.graphics import create_frame_buffers
+
+                    self.top_down_buffers[(w, h)] = (*create_frame_buffers(w, h, 4),
+                                                     np.zeros((h, w, 3), np.uint8))
+                buffers = self.top_down_buffers[(w, h)]
+            img = env._render_img(w, h, *buffers, top_down=True)
             return {}, {"frame": img}
         if cmd == "set_object":
             o = env.objects[int(a["index"])]

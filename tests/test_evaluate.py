@@ -154,10 +154,11 @@ def test_leaving_the_road_is_a_major_infraction_and_the_robot_is_put_back(sim):
     assert len(majors) >= 2 and run["major"] == len(majors) and run["completed"] == 0
     assert majors[0]["reason"] in ("off-road", "stuck")
     assert turner.resets >= 2 + len(majors)  # episode start, warm-up, then once per recovery
-    # the recovery pose is on the inner lane centre (x = 1.7 tiles going north at the start straight)
+    # the recovery pose is on the painted inner lane centre (x = 1.725 tiles going north at the start
+    # straight: 0.225 tile left of the axis), not on the simulator's lane curve (x = 1.7)
     x, z, a = majors[0]["recovered_to"]
     assert ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml").project(x, z)[1] == \
-        pytest.approx(-0.117, abs=0.01)
+        pytest.approx(-0.225 * 0.585, abs=0.005)
     k = run["trajectory"].index(None)  # the path breaks at the recovery, then resumes on the road
     assert run["trajectory"][k + 1] == pytest.approx([x, z, a], abs=1e-6)
     assert run["laps"][0].get("unfinished")
@@ -232,7 +233,7 @@ def test_painted_line_model_lands_on_the_rendered_lines(sim):
         a, b = np.array(track.lane_pose(s, +1)[:2]), np.array(track.lane_pose(s, -1)[:2])
         axis, normal = (a + b) / 2, (a - b) / np.linalg.norm(a - b)  # normal: right of the outer direction
         u, right, left = track.road_coords(*axis)
-        for key, target in (("white_right", right), ("white_left", left), ("yellow", 0.0), ("lane", 0.117)):
+        for key, target in (("white_right", right), ("white_left", left), ("yellow", 0.0), ("lane", right / 2)):
             p = axis.copy()
             for _ in range(20):  # walk along the normal to where the model puts u = target
                 here = track.road_coords(*p)
@@ -299,13 +300,14 @@ def test_cli_writes_table_json_and_png(tmp_path):
 
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
-    """A run of `train.run --preset cpu` on the bundled dataset, shortened (1 block, 64x64, one short epoch per
-    phase) so that the closed-loop smoke test drives a model that really went through training."""
+    """A run of `train.run --preset sim` (the closed-loop driver's recipe: ViT-1, MLP head, both phases) on the
+    bundled dataset, shortened (64x64, one short epoch per phase) so that the closed-loop smoke test drives a
+    model that really went through training."""
     from train import run as train_run
 
     run = tmp_path_factory.mktemp("run") / "cpu"
     data = Path(__file__).resolve().parents[1] / "data" / "duckietown_sim"
-    assert train_run.main(["--data", str(data), "--init", "random", "--preset", "cpu", "--blocks", "1",
+    assert train_run.main(["--data", str(data), "--init", "random", "--preset", "sim",
                            "--resolution", "64", "--epochs-head", "1", "--epochs-finetune", "1",
                            "--epoch-size", "16", "--workers", "1", "--out", str(run)]) == 0
     return run
@@ -323,3 +325,20 @@ def test_cli_drives_a_trained_model_directory(trained_run, tmp_path):
     (run,) = data["runs"]
     assert data["scene"] == "obstacles" and data["map"] == "vitjax_obstacles" and data["source"] == str(trained_run)
     assert run["direction"] == "outer" and run["steps"] == 60 and run["hold_frames"] == 2
+
+
+@needs_sim
+def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
+    """The sim recipe's model on the map no training frame comes from, bf16 where the CPU has it (auto)."""
+    from vitjax.execution import driving_dtype
+
+    out_json = tmp_path / "held_out.json"
+    r = run_cli("--run", str(trained_run), "--scene", "lane", "--map", "vitjax_heldout", "--outer", "1",
+                "--resolution", "64", "--sim-resolution", "160x120", "--max-seconds", "20", "--latency-frames", "2",
+                "--json", str(out_json))
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out_json.read_text())
+    assert data["map"] == "vitjax_heldout" and data["model"] == "vit-1"
+    assert data["compute_dtype"] == (driving_dtype("auto") or "float32")
+    (run,) = data["runs"]
+    assert run["steps"] == 600 or run["completed"] == 1

@@ -32,23 +32,29 @@ def test_loop_follows_the_tile_headings(loop):
     assert rect.length == pytest.approx((14 + 4 * math.pi / 4) * T, abs=0.01)
 
 
-def test_lane_centres_match_the_map_comments(loop):
-    # left column: outer lane x = 1.3 tiles driving south, inner lane x = 1.7 driving north
+def test_lane_centres_are_the_middles_of_the_painted_lanes(loop):
+    # left column (heading S, right = west): yellow middle at x = 1.487 tiles, whites at 1.043 and 1.963;
+    # the outer lane's centre is at 1.265, the inner one's at 1.725 (the simulator's lane curve: 1.3 / 1.7)
     s, u = loop.project(1.5 * T, 3.0 * T)
     assert u == pytest.approx(0.0, abs=1e-9)
     x, z, a = loop.lane_pose(s, +1)
-    assert (x / T, z / T, a) == pytest.approx((1.3, 3.0, -math.pi / 2))
+    assert (x / T, z / T, a) == pytest.approx((1.265, 3.0, -math.pi / 2))
     x, z, a = loop.lane_pose(s, -1)
-    assert (x / T, z / T, a) == pytest.approx((1.7, 3.0, math.pi / 2))
+    assert (x / T, z / T, a) == pytest.approx((1.725, 3.0, math.pi / 2))
 
 
-def test_lane_pose_projects_back_everywhere(loop):
-    for s in np.linspace(0, loop.length, 97)[:-1]:
+def test_lane_pose_is_the_painted_centre_everywhere(loop):
+    for s in np.linspace(0, loop.length, 385)[:-1]:
         for d in (+1, -1):
             x, z, a = loop.lane_pose(s, d)
-            s2, u = loop.project(x, z)
-            assert u == pytest.approx(d * 0.117, abs=2e-3)
-            assert (s2 - s + loop.length / 2) % loop.length - loop.length / 2 == pytest.approx(0, abs=0.02)
+            s2, _ = loop.project(x, z)
+            assert (s2 - s + loop.length / 2) % loop.length - loop.length / 2 == pytest.approx(0, abs=0.03)
+            u, right, left = loop.road_coords(x, z)
+            # the middle between the yellow and white middles, but for the +-10 cm smoothing of the
+            # <= 1 cm steps in the paint where two tile textures meet
+            assert u == pytest.approx((right if d > 0 else left) / 2, abs=0.008)
+            a2 = loop.lane_pose(s + d * 0.01, d)[2]
+            assert abs((a2 - a + math.pi) % (2 * math.pi) - math.pi) < 0.2  # no kinks
 
 
 def test_progress_counts_laps_both_ways(loop):
@@ -74,16 +80,22 @@ def test_footprint_corners():
 
 def test_painted_lines_on_straights_and_curves(loop):
     u, right, left = loop.road_coords(1.5 * T, 3.2 * T)  # left column axis (heading S: right = west)
-    assert (u, right, left) == pytest.approx((0.0, 0.456 * T, -0.456 * T))
-    assert loop.road_coords(1.3 * T, 3.2 * T)[0] == pytest.approx(0.2 * T)
+    assert (u, right, left) == pytest.approx((-0.013 * T, 0.444 * T, -0.476 * T))  # yellow 7.6 mm right
+    assert loop.road_coords(1.3 * T, 3.2 * T)[0] == pytest.approx(0.187 * T)
     # curve tile (1, 1), outer loop turns left around the corner (2, 2): lines bulge out at 45 degrees
     o = np.array([2.0, 2.0]) * T
-    mid = o + np.array([-1.0, -1.0]) / math.sqrt(2) * 0.586 * T
+    mid = o + np.array([-1.0, -1.0]) / math.sqrt(2) * 0.584 * T
     u, right, left = loop.road_coords(*mid)
-    assert u == pytest.approx(0.0, abs=1e-9) and right == pytest.approx((1.090 - 0.586) * T)
-    assert left == pytest.approx((0.055 - 0.586) * T)
-    edge = o + np.array([-0.510, -0.001]) * T  # at the entry edge the yellow is at 0.51
-    assert loop.road_coords(*edge)[0] == pytest.approx(0.0, abs=1e-3)
+    assert u == pytest.approx(0.0, abs=1e-9) and right == pytest.approx((1.089 - 0.584) * T)
+    assert left == pytest.approx((0.040 - 0.584) * T)
+    entry = o + np.array([-0.001, -0.511]) * T  # entry edge (east, heading W): the yellow at 0.511
+    assert loop.road_coords(*entry)[0] == pytest.approx(0.0, abs=1e-3)
+    exit_ = o + np.array([-0.516, -0.001]) * T  # exit edge (south): at 0.516 (the texture is not symmetric)
+    assert loop.road_coords(*exit_)[0] == pytest.approx(0.0, abs=1e-3)
+    # curve_right (4, 2) (outer: S -> W around the corner (4, 2)): curve_left's radii, angles reversed
+    o = np.array([4.0, 2.0]) * T
+    exit_ = o + np.array([0.001, 0.516]) * T  # exit edge (west), 90 degrees: curve_left's 0 degrees, 0.511
+    assert loop.road_coords(*exit_)[0] == pytest.approx((0.511 - 0.516) * T, abs=1e-4)
     # across the hairpin: tile (2, 2) is road but not next to (1, 2) along the loop
     assert loop.road_coords(2.05 * T, 2.5 * T) is not None
     assert loop.road_coords(2.05 * T, 2.5 * T, home=(1, 2)) is None
@@ -94,11 +106,15 @@ SOUTH, NORTH = -math.pi / 2, math.pi / 2
 
 
 def test_minor_margin_of_a_centred_robot(loop):
-    # lane centre 0.117 m from the yellow middle, body half-width 0.065: 0.052 m to spare; white 0.085
-    assert inf.MinorDetector(loop, +1).margin(1.3 * T, 3.2 * T, SOUTH) == pytest.approx(0.052)
-    assert inf.MinorDetector(loop, -1).margin(1.7 * T, 3.2 * T, NORTH) == pytest.approx(0.052)
+    # on the painted centre the body (half-width 0.065) has the same room to both lines: outer lane
+    # 0.444 tile wide (0.065 m each side), inner lane 0.476 (0.074)
+    for det, x, heading, room in ((inf.MinorDetector(loop, +1), 1.265 * T, SOUTH, 0.222 * T - 0.065),
+                                  (inf.MinorDetector(loop, -1), 1.725 * T, NORTH, 0.238 * T - 0.065)):
+        assert det.margin(x, 3.2 * T, heading) == pytest.approx(room)
+        assert det.margin(x - 0.01, 3.2 * T, heading) == pytest.approx(room - 0.01)  # 1 cm west
+        assert det.margin(x + 0.01, 3.2 * T, heading) == pytest.approx(room - 0.01)  # 1 cm east
     west = inf.MinorDetector(loop, +1).margin(1.3 * T - 0.03, 3.2 * T, SOUTH)  # 3 cm towards the white
-    assert west == pytest.approx(0.456 * T - 0.117 - 0.065 - 0.03)
+    assert west == pytest.approx((1.3 - 1.043) * T - 0.065 - 0.03)
 
 
 def test_minor_counts_each_excursion_once(loop):
@@ -120,7 +136,7 @@ def test_minor_heading_swings_the_corners(loop):
     det = inf.MinorDetector(loop, +1)
     # turned 0.6 rad left (towards the yellow): the front-left corner is 0.066 sin + 0.065 cos to the left
     assert det.margin(1.3 * T, 3.2 * T, SOUTH + 0.6) == pytest.approx(
-        0.117 - 0.066 * math.sin(0.6) - 0.065 * math.cos(0.6))
+        0.187 * T - 0.066 * math.sin(0.6) - 0.065 * math.cos(0.6))
     x = 1.3 * T + 0.03  # 3 cm towards the yellow: inside when straight, over the line when turned
     assert det.margin(x, 3.2 * T, SOUTH) > 0 > det.margin(x, 3.2 * T, SOUTH + 0.6)
 
@@ -131,8 +147,8 @@ def test_minor_obstacle_scene_allows_the_yellow_line(loop):
         for k, dx in enumerate([0.0, 0.06, 0.2, 0.234, 0.0, -0.095, 0.0]):  # over yellow, then white
             det.update(k, 1.3 * T + dx, 3.2 * T, SOUTH)
     assert lane.count == 2 and obst.count == 1
-    # driving the other lane: the far white is 0.456 T + 0.117 m from the outer lane centre
-    far = 0.456 * T + 0.117 - 0.065
+    # driving the other lane: the far white (x = 1.963 tiles) is 0.663 tile from x = 1.3
+    far = 0.663 * T - 0.065
     assert obst.margin(1.3 * T + far + 0.005, 3.2 * T, SOUTH) < 0 < obst.margin(1.3 * T + far - 0.005, 3.2 * T, SOUTH)
 
 

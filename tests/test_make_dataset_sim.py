@@ -44,3 +44,17 @@ def test_bad_arguments_are_one_line(extra, fragment, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and fragment in err, err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_pose_spreads_mix_on_course_and_drifting_frames():
+    from train import sim_dataset
+
+    mix = sim_dataset.POSE_SPREADS["drift"]
+    spreads = [sim_dataset.pose_spread(42, i) for i in range(2000)]
+    assert spreads == [sim_dataset.pose_spread(42, i) for i in range(2000)]  # a function of (seed, index)
+    assert spreads != [sim_dataset.pose_spread(43, i) for i in range(2000)]
+    drifting = [s for s in spreads if s == mix[1][:2]]
+    assert set(spreads) == {p[:2] for p in mix}
+    assert abs(len(drifting) / len(spreads) - mix[1][2]) < 0.04
+    assert mix[1][0] > 0.444 * 0.585 / 2  # drifting reaches past a line (the outer lane is 0.26 m wide)
+    assert {sim_dataset.pose_spread(42, i, "lane") for i in range(100)} == {(0.08, 0.35)}  # the bundled set's

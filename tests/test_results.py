@@ -54,12 +54,20 @@ def test_check_fails_on_an_edited_result_and_render_repairs_the_readme(tmp_path)
     assert render.first_difference((ROOT / "README.md").read_text(), copy) == "bench"
 
 
-def test_a_closed_loop_file_the_table_does_not_show_is_an_error(tmp_path, capsys):
+def test_every_closed_loop_file_is_a_row_and_a_broken_one_is_named(tmp_path, capsys):
     copy = _copy_results(tmp_path)
-    shutil.copy(copy / "closed_loop" / "lane_vit3_240.json", copy / "closed_loop" / "lane_vit12_240.json")
+    name = sorted((copy / "closed_loop").glob("privileged_*.json"))[0]
+    rec = json.loads(name.read_text())
+    before = render.closed_loop(copy)
+    rec["map"] = "vitjax_elsewhere"
+    (copy / "closed_loop" / "privileged_elsewhere.json").write_text(json.dumps(rec))
+    after = render.closed_loop(copy)  # the new file is one more row, on its map
+    assert len(after.splitlines()) == len(before.splitlines()) + 1 and "| vitjax_elsewhere |" in after
+    del rec["runs"]
+    (copy / "closed_loop" / "privileged_elsewhere.json").write_text(json.dumps(rec))
     assert render.main(["--check", "--results", str(copy)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "lane_vit12_240.json is not in the README's closed-loop table" in err
+    assert err.count("\n") == 1 and "closed_loop/privileged_elsewhere.json lacks 'runs'" in err, err
 
 
 def test_blocks_must_match_the_renderers():

@@ -1,6 +1,8 @@
 """Make a labelled dataset in the VOC layout (see train/voc_writer.py), from the simulator or from labelme.
 
-    python -m train.make_dataset sim --out data/duckietown_sim --n 100 --seed 42 [--maps vitjax_loop vitjax_obstacles] [--resolution 480]
+    python -m train.make_dataset sim --out data/sim_3000 --n 3000 --seed 7 --resolution 240   # the sim preset's data
+    python -m train.make_dataset sim --out data/duckietown_sim --n 100 --seed 42 --resolution 240 --poses lane
+                                     [--maps vitjax_loop vitjax_obstacles]
     python -m train.make_dataset labelme --in my_annotations/ --out data/my_duckietown
 
 `sim` renders frames from the Duckietown simulator (needs `bash sim/setup.sh` once) at poses spread along
@@ -56,6 +58,9 @@ def main(argv=None) -> int:
     sim.add_argument("--n", type=int, default=100, help="number of frames")
     sim.add_argument("--maps", nargs="+", default=["vitjax_loop", "vitjax_obstacles"])
     sim.add_argument("--resolution", type=int, default=480, help="camera frame height; width is 4/3 of it")
+    sim.add_argument("--poses", choices=("drift", "lane"), default="drift",
+                     help="drift: half the frames off course (up to 16 cm, 0.7 rad); lane: near the lane centre "
+                          "(8 cm, 0.35 rad; the bundled set)")
     lm = sub.add_parser("labelme", help="import labelme JSON annotations")
     lm.add_argument("--in", dest="in_dir", required=True, type=Path)
     for p in (sim, lm):

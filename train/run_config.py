@@ -105,9 +105,13 @@ def check_preset(name: str, overrides: dict) -> None:
             raise ConfigError(f"preset {name!r}: {key} = {value!r} is not one of {choices}")
 
 
-# Trains on the bundled simulator dataset in a few minutes on a small CPU: 3 blocks at 128x128 (256 patches).
+# cpu: trains on the bundled simulator dataset in a few minutes on a small CPU, 3 blocks at 128x128 (256 patches).
+# sim: the closed-loop driver, ViT-1 at 240x240 (900 patches) on a made simulator set (train.make_dataset sim
+# --n 3000), the paper's head and both phases, 15,000 steps: about 30 minutes on a 2-core CPU (head steps ~35 ms,
+# finetune ~130 ms, plus a validation pass per epoch).
 PRESETS = {
     "cpu": {"resolution": 128, "blocks": 3, "epochs_head": 5, "epochs_finetune": 2, "epoch_size": 200},
+    "sim": {"resolution": 240, "blocks": 1, "epochs_head": 5, "epochs_finetune": 10, "epoch_size": 1000},
 }
 for _name, _overrides in PRESETS.items():
     check_preset(_name, _overrides)  # a typo in a preset fails at import, not silently at train time

@@ -1,8 +1,10 @@
 """Frames and per-pixel labels from the Duckietown simulator, for `python -m train.make_dataset sim`.
 
 Frame i goes to map `maps[i % len(maps)]` and is rendered at a pose drawn with seed (seed, i): a point along
-the right lane of a random road tile, offset up to 8 cm from the lane centre and turned up to 0.35 rad from
-the lane direction (the spread a lane-following robot sees, including its mistakes). On maps with objects,
+the right lane of a random road tile (the simulator's lane curve), offset from it and turned from the lane
+direction, by `--poses`: `drift` (default) makes half the frames "on course" (up to 5 cm, 0.25 rad) and half
+"drifting" (up to 16 cm, wheels on or over a line, and 0.7 rad): a driver sees its own mistakes and must still
+segment them, or it cannot recover. `lane` (up to 8 cm, 0.35 rad, the bundled set's spread) stays near the lane. On maps with objects,
 8 such poses are tried and the one that sees the most object pixels is kept, so obstacles are in view. With domain
 randomisation on, the simulator also varies lighting, textures and camera pose per episode. Labels come
 from the simulator's scene (sim/labelpass.py), not from colours.
@@ -20,8 +22,9 @@ from train import voc_writer
 from vitjax.classes import CLASS_ID
 from vitjax.resolution import resolution_error
 
-MAX_OFFSET_M = 0.08
-MAX_HEADING_RAD = 0.35
+# --poses NAME -> ((max lateral offset m, max heading error rad, share of the frames), ...)
+POSE_SPREADS = {"drift": ((0.05, 0.25, 0.5), (0.16, 0.7, 0.5)),  # on course, drifting
+                "lane": ((0.08, 0.35, 1.0),)}
 OBJECT_CANDIDATES = 8  # on maps with objects: poses tried per frame, the one seeing most object pixels kept
 OBJECT_CLASSES = tuple(CLASS_ID[name] for name in ("duckiebot", "sign", "duck"))
 
@@ -30,7 +33,18 @@ def frame_seed(seed: int, index: int) -> int:
     return seed * 1_000_003 + index
 
 
-def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True):
+def pose_spread(seed: int, index: int, poses: str = "drift") -> tuple[float, float]:
+    """(max offset m, max heading rad) of frame `index`: a pure function of (seed, index), by POSE_SPREADS."""
+    spreads = POSE_SPREADS[poses]
+    if len(spreads) == 1:
+        return spreads[0][:2]
+    u = np.random.default_rng([seed, index, 7]).uniform()
+    edges = np.cumsum([share for _, _, share in spreads])
+    offset, heading, _ = spreads[min(int(np.searchsorted(edges, u, side="right")), len(spreads) - 1)]
+    return offset, heading
+
+
+def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True, poses: str = "drift"):
     """Yields (i, stem, rgb, label) for i = 0..n-1, map by map."""
     width = height * 4 // 3
     by_map = {m: [i for i in range(n) if i % len(maps) == k] for k, m in enumerate(maps)}
@@ -45,9 +59,10 @@ def render_frames(maps, n: int, seed: int, height: int, domain_rand: bool = True
                 for i in indices:
                     sim.reset(seed=frame_seed(seed, i))  # new episode: new domain randomisation draw
                     best = None
+                    max_offset, max_heading = pose_spread(seed, i, poses)
                     for t in range(tries):
-                        frame, _ = sim.sample_pose(frame_seed(seed, i) * OBJECT_CANDIDATES + t, MAX_OFFSET_M,
-                                                   MAX_HEADING_RAD)
+                        frame, _ = sim.sample_pose(frame_seed(seed, i) * OBJECT_CANDIDATES + t, max_offset,
+                                                   max_heading)
                         label = sim.labels().astype(np.int32)
                         seen = int(np.isin(label, OBJECT_CLASSES).sum())
                         if best is None or seen > best[0]:
@@ -67,6 +82,12 @@ def generate(args) -> dict:
     if args.resolution < 48:
         raise ValueError(f"--resolution must be at least 48, got {args.resolution}")
     info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution,
-            "max_offset_m": MAX_OFFSET_M, "max_heading_rad": MAX_HEADING_RAD, "object_candidates": OBJECT_CANDIDATES}
-    samples = render_frames(args.maps, args.n, args.seed, args.resolution)
+            "object_candidates": OBJECT_CANDIDATES}
+    spreads = POSE_SPREADS[args.poses]
+    if args.poses == "lane":  # the bundled set's record, kept as it was so its command rewrites it byte for byte
+        info |= {"max_offset_m": spreads[0][0], "max_heading_rad": spreads[0][1]}
+    else:
+        info |= {"poses": args.poses, "pose_spreads": [{"max_offset_m": o, "max_heading_rad": h, "share": w}
+                                                       for o, h, w in spreads]}
+    samples = render_frames(args.maps, args.n, args.seed, args.resolution, poses=args.poses)
     return voc_writer.write_dataset(args.out, args.n, samples, seed=args.seed, overwrite=args.overwrite, info=info)
