@@ -196,8 +196,8 @@ def closed_loop(results: Path) -> str:
             continue
         lines += ([""] if lines else []) + [
             f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses:", "",
-            f"| driver | input | map | outer | inner | total | policy ms / hold | {paper_head} |",
-            "|---|---|---|---|---|---|---|---|"]
+            f"| driver | input | camera | map | outer | inner | total | policy ms / hold | {paper_head} |",
+            "|---|---|---|---|---|---|---|---|---|"]
         for key, map_name, label, rec in sorted(rows[scene], key=lambda r: (r[0], r[1])):
             runs = {r["direction"]: r for r in rec["runs"]}
             ms = [r["policy_s"] * 1e3 for r in rec["runs"] if r.get("policy_s") is not None]
@@ -207,7 +207,8 @@ def closed_loop(results: Path) -> str:
                      for d in ("outer", "inner")]
             total = f"{sum(r['minor'] for r in rec['runs'])} / {sum(r['major'] for r in rec['runs'])}"
             res = "-" if rec["resolution"] is None else rec["resolution"]
-            lines.append(f"| {label} | {res} | {map_name} | {cells[0]} | {cells[1]} | {total} | {timing} | "
+            camera = "x".join(map(str, rec.get("sim_resolution") or ())) or "-"
+            lines.append(f"| {label} | {res} | {camera} | {map_name} | {cells[0]} | {cells[1]} | {total} | {timing} | "
                          f"{theirs(paper, rec['model'], rec['resolution'])} |")
     return "\n".join(lines + ["", origin(records)])
 
