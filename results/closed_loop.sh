@@ -1,46 +1,58 @@
 #!/usr/bin/env bash
-# Re-measure the README's Tables II and III: every results/closed_loop/*.json, one nav.evaluate run each
-# (five loops: 2 outer + 3 inner), then re-render the README.
+# Re-measure the README's Tables II and III: every results/closed_loop/*.json is one nav.evaluate run (five
+# loops: 2 outer + 3 inner) named ROW_MAP.json; then the README is re-rendered (python -m results.render).
 #
-#   bash results/closed_loop.sh yardstick   # privileged driver, centred and offset 7 cm, on all four maps
-#   bash results/closed_loop.sh baselines   # dt-core (its defaults, its agent.yaml) and HSV lines
-#   bash results/closed_loop.sh vit         # needs runs/sim (train.run --preset sim) and runs/cpu (--preset cpu)
+#   bash results/closed_loop.sh ROW [MAP ...]   # one row on the given maps (default: all four)
+#   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
+#   bash results/closed_loop.sh baselines       # rows dtcore_agent, dtcore, hsv
+#   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16
 #
-# Maps: lane -> vitjax_loop (training) and vitjax_heldout; obstacles -> vitjax_obstacles (training) and
-# vitjax_heldout_obstacles. Camera 320x240 (what a 240 input sees), 640x480 for the 480 input; the privileged
-# driver reads no camera and runs at 160x120. Run on an otherwise idle machine: a slow policy holds its commands
-# for more frames (the latency model), so a loaded CPU drives worse.
+# Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
+# and vitjax_heldout_obstacles. The ViT rows need runs/sim (train.run --preset sim) and runs/cpu (--preset cpu).
+# Camera 320x240 (what a 240 input sees), 640x480 for the 480 input; the privileged driver reads no camera and
+# runs at 160x120. The ViT rows hold each command for its measured compute time, so run them on an otherwise idle
+# machine (a loaded CPU drives worse); the baselines take a few ms per frame, one frame on an idle machine, and
+# are pinned to it (--latency-frames 1) so that their rows do not depend on the load.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-OUT=results/closed_loop
 PLOTS=${PLOTS:-runs/closed_loop}
-mkdir -p "$PLOTS"
-MAPS=("lane vitjax_loop" "lane vitjax_heldout" "obstacles vitjax_obstacles" "obstacles vitjax_heldout_obstacles")
+ALL_MAPS=(vitjax_loop vitjax_heldout vitjax_obstacles vitjax_heldout_obstacles)
 
-each_map() {  # each_map NAME ARGS...: one five-loop run per map, results/closed_loop/NAME_MAP.json
-  local name=$1; shift
-  for pair in "${MAPS[@]}"; do
-    local scene=${pair% *} map=${pair#* }
-    echo "== $name $map" >&2
-    "$PY" -m nav.evaluate "$@" --scene "$scene" --map "$map" --laps 5 \
-      --json "$OUT/${name}_${map}.json" --plot "$PLOTS/${name}_${map}.png"
+row_args() {  # the nav.evaluate arguments of a row
+  case "$1" in
+    privileged) echo "--baseline privileged --sim-resolution 160x120" ;;
+    privileged_plus007) echo "--baseline privileged --offset 0.07 --sim-resolution 160x120" ;;
+    privileged_minus007) echo "--baseline privileged --offset -0.07 --sim-resolution 160x120" ;;
+    dtcore_agent) echo "--baseline dt-core-agent --max-seconds 300 --latency-frames 1 --sim-resolution 320x240" ;;
+    dtcore) echo "--baseline dt-core --latency-frames 1 --sim-resolution 320x240" ;;
+    hsv) echo "--baseline hsv --resolution 240 --latency-frames 1 --sim-resolution 320x240" ;;
+    vit1_240_bf16) echo "--run runs/sim --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
+    vit3_240_bf16) echo "--run runs/cpu --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
+    vit1_480_bf16) echo "--run runs/sim --resolution 480 --compute-dtype bfloat16 --sim-resolution 640x480" ;;
+    *) return 1 ;;
+  esac
+}
+
+run_row() {  # run_row ROW MAP...
+  local row=$1; shift
+  local args; args=$(row_args "$row") || { echo "closed_loop.sh: unknown row '$row'" >&2; exit 2; }
+  mkdir -p "$PLOTS"
+  for map in "${@:-${ALL_MAPS[@]}}"; do
+    local scene=lane
+    [[ $map == *obstacles* ]] && scene=obstacles
+    echo "== $row $map" >&2
+    # shellcheck disable=SC2086  # the row's arguments are words
+    "$PY" -m nav.evaluate $args --scene "$scene" --map "$map" --laps 5 \
+      --json "results/closed_loop/${row}_${map}.json" --plot "$PLOTS/${row}_${map}.png"
   done
 }
 
 case "${1:-}" in
-  yardstick)
-    each_map privileged --baseline privileged --sim-resolution 160x120
-    each_map privileged_plus007 --baseline privileged --offset 0.07 --sim-resolution 160x120
-    each_map privileged_minus007 --baseline privileged --offset -0.07 --sim-resolution 160x120 ;;
-  baselines)
-    each_map dtcore_agent --baseline dt-core-agent --max-seconds 300 --sim-resolution 320x240
-    each_map dtcore --baseline dt-core --sim-resolution 320x240
-    each_map hsv --baseline hsv --resolution 240 --sim-resolution 320x240 ;;
-  vit)
-    each_map vit1_240_bf16 --run runs/sim --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240
-    each_map vit3_240_bf16 --run runs/cpu --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240
-    each_map vit1_480_bf16 --run runs/sim --resolution 480 --compute-dtype bfloat16 --sim-resolution 640x480 ;;
-  *) echo "usage: bash results/closed_loop.sh yardstick|baselines|vit" >&2; exit 2 ;;
+  yardstick) for r in privileged privileged_plus007 privileged_minus007; do run_row "$r"; done ;;
+  baselines) for r in dtcore_agent dtcore hsv; do run_row "$r"; done ;;
+  vit) for r in vit1_240_bf16 vit3_240_bf16 vit1_480_bf16; do run_row "$r"; done ;;
+  "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ROW [MAP ...]" >&2; exit 2 ;;
+  *) row=$1; shift; run_row "$row" "$@" ;;
 esac
 "$PY" -m results.render

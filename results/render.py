@@ -11,6 +11,7 @@ the README is left as written. Blocks and their sources:
     bench        results/bench.json, results/bench_960.json   python -m nav.bench ... --json results/bench.json
     bench-notes  the same, results/bf16_agreement.json        python -m train.evaluate ... --compute-dtype bfloat16
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
+    sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -315,7 +316,26 @@ def train_steps(results: Path) -> str:
     return " ".join(out) + " " + origin({"train_steps.json": rec})
 
 
-BLOCKS = {"parity": parity, "closed-loop": closed_loop, "bench": bench, "bench-notes": bench_notes,
+def sim_preset(results: Path) -> str:
+    """The closed-loop driver's recipe: training time and test scores of the --preset sim run."""
+    rec = load(results, "sim_preset.json")
+    try:
+        t, names, rows = rec["training"], rec["class_names"], rec["results"]
+        parts = []
+        for res, row in sorted(rows.items(), key=lambda kv: int(kv[0])):
+            ious = ", ".join(f"{n} {v:.2f}" for n, v in zip(names, row["iou_per_class"]) if v is not None)
+            parts.append(f"at {res}: mIoU {row['miou']:.3f}, mAcc {row['macc']:.3f} (IoU {ious})")
+        minutes = t["seconds"] / 60
+    except (KeyError, TypeError, ValueError) as e:
+        raise ResultsError(f"results/sim_preset.json lacks {e} (write it with python -m train.evaluate --json)") \
+            from None
+    return (f"`--preset sim` trained `{rec['run']}` on `{rec['data']}` in {minutes:.0f} minutes on a "
+            f"{describe(rec['machine'])} ({t['epochs']} epochs; median step {t['head_step_s'] * 1e3:.0f} ms head, "
+            f"{t['finetune_step_s'] * 1e3:.0f} ms finetune). On its {rec['split']} split, " + "; ".join(parts)
+            + ". " + origin({"sim_preset.json": rec}))
+
+
+BLOCKS = {"parity": parity, "closed-loop": closed_loop, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps}
 
 

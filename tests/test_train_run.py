@@ -114,6 +114,13 @@ def test_evaluate_cli_at_several_resolutions(uninterrupted, data, capsys):
     assert report["results"]["32"]["patches"] < report["results"]["48"]["patches"]
     test = json.loads((out / "test_metrics.json").read_text())
     assert report["results"]["32"]["miou"] == pytest.approx(test["miou"], abs=1e-9)
+    # per-class IoU: its mean over the classes present is the mIoU; the run's training time from metrics.jsonl
+    ious = report["results"]["32"]["iou_per_class"]
+    assert len(ious) == len(report["class_names"]) and "IoU _background_" in table
+    assert np.mean([v for v in ious if v is not None]) == pytest.approx(test["miou"], abs=1e-9)
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert report["training"]["epochs"] == len(records)
+    assert report["training"]["seconds"] == pytest.approx(sum(r["epoch_s"] for r in records), abs=0.1)
 
 
 def test_evaluate_bf16_agreement(uninterrupted, data, tmp_path):

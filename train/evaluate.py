@@ -13,6 +13,7 @@ vitjax/run_record.py). Bad input: one line on stderr, exit code 2.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -27,7 +28,8 @@ from vitjax.output_path import check_writable
 
 def evaluate(params, config, split, resolution: int, loader, place, batch_size: int = 1, eval_step=None,
              keep: int = 0, execution=None):
-    """Scores over every patch of `split` at `resolution`: {"macc", "miou", "f1", "acc", "loss", "patches"}.
+    """Scores over every patch of `split` at `resolution`: {"macc", "miou", "f1", "acc", "loss", "patches",
+    "iou_per_class"} (None for a class neither in the masks nor predicted).
 
     With keep > 0 also returns the first `keep` (image, truth, prediction) triples (for predictions.png).
     """
@@ -41,8 +43,21 @@ def evaluate(params, config, split, resolution: int, loader, place, batch_size: 
         count += int(out["count"])
         if len(shown) < keep:
             shown += list(zip(images, labels, np.asarray(out["pred"])))[: keep - len(shown)]
-    result = metrics.scores(cm) | {"loss": total / max(count, 1), "patches": int(cm.sum())}
+    iou = [None if v != v else v for v in metrics.per_class(cm)["iou"]]  # NaN (absent class) -> None: valid JSON
+    result = metrics.scores(cm) | {"loss": total / max(count, 1), "patches": int(cm.sum()), "iou_per_class": iou}
     return (result, shown) if keep else result
+
+
+def training_time(run: Path) -> dict | None:
+    """{"seconds", "epochs", "head_step_s", "finetune_step_s"} of the run from RUN/metrics.jsonl (train and
+    validation time of every epoch, median step times); None when the run has no readable metrics."""
+    try:
+        records = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines() if line]
+        steps_by_phase = {p: sorted(r["step_s"] for r in records if r["phase"] == p) for p in ("head", "finetune")}
+        return {"seconds": round(sum(r["epoch_s"] for r in records), 1), "epochs": len(records)} | {
+            f"{p}_step_s": round(v[len(v) // 2], 4) for p, v in steps_by_phase.items() if v}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def main(argv=None) -> int:
@@ -95,8 +110,10 @@ def main(argv=None) -> int:
             b = s[args.compute_dtype]
             print(f"{args.compute_dtype:>10} {b['patches']:>9} {b['miou']:>7.4f} {b['macc']:>7.4f} {b['f1']:>7.4f}"
                   f"  same class as float32 on {100 * b['agreement_with_float32']:.2f}% of patches")
+        print(f"{'':>10} IoU " + ", ".join(f"{n} {v:.3f}" for n, v in zip(names, s["iou_per_class"]) if v is not None))
     out = args.json or args.run / f"evaluate_{args.split}.json"
     report = {"run": str(args.run), "data": str(args.data), "split": args.split, "train_resolution": model.resolution,
+              "class_names": list(names), "training": training_time(args.run),
               "results": {str(r): s for r, s in rows.items()}}
     run_record.write(out, report, "train.evaluate", argv)
     print(f"wrote {out}")

@@ -81,13 +81,13 @@ def generate(args) -> dict:
         raise ValueError(bad)
     if args.resolution < 48:
         raise ValueError(f"--resolution must be at least 48, got {args.resolution}")
-    info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution,
-            "object_candidates": OBJECT_CANDIDATES}
+    info = {"source": "gym-duckietown", "maps": list(args.maps), "seed": args.seed, "resolution": args.resolution}
     spreads = POSE_SPREADS[args.poses]
-    if args.poses == "lane":  # the bundled set's record, kept as it was so its command rewrites it byte for byte
+    if args.poses == "lane":  # the bundled set's record, as it was, so that its command rewrites it byte for byte
         info |= {"max_offset_m": spreads[0][0], "max_heading_rad": spreads[0][1]}
     else:
         info |= {"poses": args.poses, "pose_spreads": [{"max_offset_m": o, "max_heading_rad": h, "share": w}
                                                        for o, h, w in spreads]}
+    info["object_candidates"] = OBJECT_CANDIDATES
     samples = render_frames(args.maps, args.n, args.seed, args.resolution, poses=args.poses)
     return voc_writer.write_dataset(args.out, args.n, samples, seed=args.seed, overwrite=args.overwrite, info=info)
