@@ -4,7 +4,7 @@
 #
 #   bash results/closed_loop.sh ROW [MAP ...]   # one row on the given maps (default: all four)
 #   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
-#   bash results/closed_loop.sh baselines       # rows dtcore_agent, dtcore, hsv
+#   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv, dtcore (training maps)
 #   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16
 #
 # Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
@@ -50,7 +50,8 @@ run_row() {  # run_row ROW MAP...
 
 case "${1:-}" in
   yardstick) for r in privileged privileged_plus007 privileged_minus007; do run_row "$r"; done ;;
-  baselines) for r in dtcore_agent dtcore hsv; do run_row "$r"; done ;;
+  baselines)  # dt-core with its default parameter files only on the training maps: it fails on the grass
+    run_row dtcore_agent; run_row hsv; run_row dtcore vitjax_loop vitjax_obstacles ;;
   vit) for r in vit1_240_bf16 vit3_240_bf16 vit1_480_bf16; do run_row "$r"; done ;;
   "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ROW [MAP ...]" >&2; exit 2 ;;
   *) row=$1; shift; run_row "$row" "$@" ;;
