@@ -1,4 +1,5 @@
-"""Shared fixtures: one random DINO-format reference model, its checkpoint, and a parity table for the log."""
+"""Shared fixtures: one random DINO-format reference model, its checkpoint, a parity table for the log, and a
+simulator on the lane map for the tests that drive it."""
 
 from __future__ import annotations
 
@@ -31,6 +32,18 @@ def dino_pth(reference, tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "dino_deitsmall8_random.pth"
     torch.save(reference.state_dict(), path)
     return path
+
+
+@pytest.fixture(scope="module")
+def sim():
+    """A simulator on the lane map (vitjax_loop) at a 160x120 camera, one per test module; skips, saying why,
+    without the simulator venv."""
+    from sim import client as simclient
+
+    if not simclient.available():
+        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
+    with simclient.SimClient("vitjax_loop", 160, 120) as s:
+        yield s
 
 
 def pytest_terminal_summary(terminalreporter):

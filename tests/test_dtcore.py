@@ -325,14 +325,6 @@ def test_policy_rejects_bad_settings():
 
 
 # ---- in the simulator --------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def sim():
-    if not simclient.available():
-        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
-    with simclient.SimClient("vitjax_loop", 160, 120) as s:
-        yield s
-
-
 @needs_sim
 def test_lane_filter_measures_the_robots_offset_in_the_simulator(sim):
     """Frames of the outer lane's first straight tiles at the painted lane centre and 0.05 m to either side

@@ -121,14 +121,6 @@ def test_a_robot_that_never_moves_is_stuck():
     assert run["major"] == len(stuck) and run["completed"] == 0
 
 
-@pytest.fixture(scope="module")
-def sim():
-    if not simclient.available():
-        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
-    with simclient.SimClient("vitjax_loop", 160, 120) as s:
-        yield s
-
-
 @needs_sim
 def test_oracle_completes_a_lap_without_major_infractions(sim):
     result = ev.evaluate(Oracle(), "lane", outer=1, inner=0, sim=sim, observe=observe)

@@ -30,14 +30,6 @@ def track():
     return inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml")
 
 
-@pytest.fixture(scope="module")
-def sim():
-    if not simclient.available():
-        pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
-    with simclient.SimClient("vitjax_loop", 160, 120) as s:
-        yield s
-
-
 def test_reference_path_is_the_lane_centre_and_offsets_move_it(track):
     for d in (+1, -1):
         base = PrivilegedPolicy(track).path(d)
