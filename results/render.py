@@ -173,6 +173,8 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
     return (rank, model), BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
 
 
+# Within a driver: the training maps, then the held-out ones (nav/evaluate.py SCENES, HELD_OUT), then others.
+MAP_ORDER = ("vitjax_loop", "vitjax_obstacles", "vitjax_heldout", "vitjax_heldout_obstacles")
 TABLES = {"lane": ("Table II, lane following", _paper_loop, "paper (Table II) outer, inner"),
           "obstacles": ("Table III, obstacle avoidance", _paper_obstacles, "paper (Table III)")}
 
@@ -199,7 +201,8 @@ def closed_loop(results: Path) -> str:
             f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses:", "",
             f"| driver | input | camera | map | outer | inner | total | policy ms / hold | {paper_head} |",
             "|---|---|---|---|---|---|---|---|---|"]
-        for key, map_name, label, rec in sorted(rows[scene], key=lambda r: (r[0], r[1])):
+        order = lambda r: (r[0], MAP_ORDER.index(r[1]) if r[1] in MAP_ORDER else len(MAP_ORDER), r[1])
+        for key, map_name, label, rec in sorted(rows[scene], key=order):
             runs = {r["direction"]: r for r in rec["runs"]}
             ms = [r["policy_s"] * 1e3 for r in rec["runs"] if r.get("policy_s") is not None]
             hold = [r["hold_frames"] for r in rec["runs"] if r.get("hold_frames") is not None]
