@@ -333,4 +333,5 @@ def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
     assert data["map"] == "vitjax_heldout" and data["model"] == "vit-1"
     assert data["compute_dtype"] == (driving_dtype("auto") or "float32")
     (run,) = data["runs"]
-    assert run["steps"] == 600 or run["completed"] == 1
+    # 20 s x 30 fps = 600 frames, the last command's hold (2 frames) may run one over; or a lap within them
+    assert run["completed"] == 1 or (600 <= run["steps"] <= 601 and run["laps"][-1]["unfinished"])
