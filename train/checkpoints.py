@@ -23,6 +23,7 @@ import logging
 import os
 import re
 import sys
+import warnings
 from pathlib import Path
 
 import jax
@@ -95,6 +96,10 @@ def quiet_orbax_leftovers() -> None:
     hook._drops_orbax_leftovers = True
     sys.unraisablehook = hook
     logging.getLogger("asyncio").addFilter(_not_an_orbax_task_report)
+    # A failed restore leaves orbax's per-array device_put coroutine unstarted; when the collector finds it (at
+    # exit, so only sometimes) Python warns "coroutine '..._index_and_device_put' was never awaited".
+    warnings.filterwarnings("ignore", message=r"coroutine '.*_index_and_device_put' was never awaited",
+                            category=RuntimeWarning)
 
 
 @contextlib.contextmanager
