@@ -3,6 +3,7 @@
     python -m nav.bench --json runs/bench.json                   # ViT 1 and 3 blocks at 240, 480, 960
     python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
+    python -m nav.bench --peers --bf16 --reps 7 --resolutions 240 480 --json results/bench.json  # + deployment peers
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
 count, same weights: random DINO-initialised ViT + MLP head), so peak RSS is the pipeline's own. Timed: the whole
@@ -10,11 +11,14 @@ per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
 - PyTorch: cv2.resize + numpy normalise + the reference ViT forward (convert/torch_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
+With --peers (`pip install -e '.[bench]'`): torch.compile, ONNX Runtime and OpenVINO (f32 and default precision)
+run the same reference network inside the same per-frame pipeline (nav/bench_peers.py).
 Timing is paired: each of `--reps` rounds runs a burst of frames (~0.3 s; its mean is the round's time) in
 every worker back to back (the others wait idle), then a 2048^2 f32 matmul in each, so a shared or throttled
 machine slows both sides of a pair alike. Reported: median and spread of the round times, the median of the
 per-round vitjax/PyTorch ratios, compile time, achieved GFLOP/s (analytic FLOPs) and its median share of the
-same round's matmul GFLOP/s.
+same round's matmul GFLOP/s (bf16: also of a 2048^2 bf16 matmul with f32 accumulation), and each vitjax row's
+paired ratio to every other pipeline.
 PyTorch at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960.
 The JSON starts with the run record (command, commit, machine, date: vitjax/run_record.py); results/render.py
 turns results/bench.json and results/bench_960.json into the README's Table I.
@@ -32,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nav.bench_peers import PEERS
 from vitjax import controller, heads, preprocess, vit
 from vitjax.classes import CLASS_NAMES
 from vitjax.cli_exit import EXIT_REFUSED
@@ -44,7 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 HEAD = heads.HeadConfig("mlp", len(CLASS_NAMES))
 HEAD_WIDTHS = HEAD.widths
 CONTROL = controller.ControllerConfig(task="lane")
-FRAMEWORKS = ("vitjax", "vitjax-bf16", "torch")
+VITJAX = ("vitjax", "vitjax-bf16")
+FRAMEWORKS = (*VITJAX, "torch", *PEERS)
 # Rough peak of the PyTorch reference at 960 (not measured): its dense (6, 14401, 14401) f32 attention is ~5 GB
 # per matrix, and about four are alive at once (scores, scaled scores, softmax, the previous block's attention).
 TORCH_960_GB = 21
@@ -94,14 +100,18 @@ def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
     a = jax.random.normal(key, (2048, 2048))
     mm = jax.jit(lambda a: a @ a)
     mm(a).block_until_ready()
+    # The bf16 pipeline's ceiling: bf16 inputs, f32 accumulation, as its matmuls run (vitjax/matmul.py).
+    a16 = a.astype(jax.numpy.bfloat16)
+    mm16 = jax.jit(lambda a: jax.numpy.matmul(a, a, preferred_element_type=jax.numpy.float32))
+    mm16(a16).block_until_ready()
 
     def memory():
         stats = jax.devices()[0].memory_stats() or {}
         return {"device_peak_mb": stats["peak_bytes_in_use"] / 2**20} if "peak_bytes_in_use" in stats else {}
 
-    info = {"device": str(jax.devices()[0]), "params": vit.param_count(params)}
-    return (lambda: jax.block_until_ready(nav.step(pilot, frame, phi)), lambda: mm(a).block_until_ready(), info,
-            memory)
+    info = {"device": str(jax.devices()[0]), "params": vit.param_count(params), "jax": jax.__version__}
+    run = lambda: jax.block_until_ready(nav.step(pilot, frame, phi))
+    return run, lambda: mm(a).block_until_ready(), info, memory, lambda: mm16(a16).block_until_ready()
 
 
 def numpy_controller(gh: int, gw: int, config: controller.ControllerConfig = CONTROL):
@@ -151,20 +161,35 @@ def pipeline_torch(depth: int, r: int):
         return control(labels)
 
     a = torch.randn(2048, 2048)
-    return run, lambda: a @ a, {"threads": torch.get_num_threads()}, dict
+    return run, lambda: a @ a, {"threads": torch.get_num_threads(), "torch": torch.__version__}, dict
 
 
 def serve(framework: str, depth: int, r: int) -> int:
     """Worker process: set up and warm up, then answer one stdin command per line with one JSON line:
-    `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul, `end` -> peak memory."""
+    `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul,
+    `matmul_bf16` (vitjax workers) -> the same in bf16 with f32 accumulation, `end` -> peak memory."""
     if framework not in FRAMEWORKS:
         print(f"bench worker: unknown framework {framework!r}, expected one of {FRAMEWORKS}", file=sys.stderr)
         return EXIT_REFUSED
     t0 = time.perf_counter()
+    matmul_bf16 = None
     if framework == "torch":
         run, matmul, info, memory = pipeline_torch(depth, r)
+    elif framework in PEERS:
+        from nav.bench_peers import missing_package, pipeline_peer
+
+        if missing := missing_package(framework):
+            print(f"bench worker: {framework} needs the package {missing!r}: pip install -e '.[bench]'",
+                  file=sys.stderr)
+            return EXIT_REFUSED
+
+        g = r // 8
+        run, matmul, info = pipeline_peer(framework, depth, r, _frame(), HEAD_WIDTHS, numpy_controller(g, g),
+                                          preprocess.IMAGENET_MEAN, preprocess.IMAGENET_STD)
+        memory = dict
     else:
-        run, matmul, info, memory = pipeline_vitjax(depth, r, "bfloat16" if framework == "vitjax-bf16" else None)
+        run, matmul, info, memory, matmul_bf16 = pipeline_vitjax(
+            depth, r, "bfloat16" if framework == "vitjax-bf16" else None)
     t1 = time.perf_counter()
     run()  # compiles (vitjax) / warms up (torch)
     t2 = time.perf_counter()
@@ -172,7 +197,7 @@ def serve(framework: str, depth: int, r: int) -> int:
     # A round runs a burst of frames (about 0.3 s) so that one frame's cold start after the other workers' turn
     # (caches, sleeping threads) does not dominate small inputs; the reported time is the burst's mean.
     burst = int(min(20, max(1, round(0.3 / (time.perf_counter() - t2)))))
-    first = "warmup_s" if framework == "torch" else "compile_s"
+    first = "compile_s" if framework in (*VITJAX, "torch-compile") else "warmup_s"
     print(json.dumps(info | {"setup_s": t1 - t0, first: t2 - t1, "burst": burst}), flush=True)
     for line in sys.stdin:
         cmd = line.strip()
@@ -181,8 +206,8 @@ def serve(framework: str, depth: int, r: int) -> int:
             for _ in range(burst):
                 run()
             print(json.dumps({"s": (time.perf_counter() - t0) / burst}), flush=True)
-        elif cmd == "matmul":
-            matmul()
+        elif cmd == "matmul" or (cmd == "matmul_bf16" and matmul_bf16):
+            (matmul if cmd == "matmul" else matmul_bf16)()
             print(json.dumps({"gflops": 2 * 2048**3 / (time.perf_counter() - t0) / 1e9}), flush=True)
         elif cmd == "end":
             print(json.dumps({"peak_rss_mb": _peak_rss_mb()} | memory()), flush=True)
@@ -230,11 +255,14 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
                 out[fw] = {"error": str(e)}
         times = {fw: [] for fw in workers}
         gflops = {fw: [] for fw in workers}
+        gflops_bf16 = {fw: [] for fw in workers}
         for _ in range(reps):
             for fw, w in list(workers.items()):
                 try:
                     times[fw].append(w.ask("frame")["s"])
                     gflops[fw].append(w.ask("matmul")["gflops"])
+                    if fw == "vitjax-bf16":
+                        gflops_bf16[fw].append(w.ask("matmul_bf16")["gflops"])
                 except RuntimeError as e:
                     out[fw] = {"error": str(e)}
                     w.close()
@@ -246,13 +274,23 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
             res["gflops"] = float(np.median(per_round))
             res["matmul_gflops"] = float(np.median(gflops[fw]))
             res["share_of_matmul"] = float(np.median([a / b for a, b in zip(per_round, gflops[fw])]))
+            if gflops_bf16[fw]:
+                res["matmul_bf16_gflops"] = float(np.median(gflops_bf16[fw]))
+                res["share_of_bf16_matmul"] = float(np.median([a / b for a, b in zip(per_round, gflops_bf16[fw])]))
             out[fw] = res
-        for fw in ("vitjax", "vitjax-bf16"):
-            if fw in workers and "torch" in workers:
-                pairs = [t / j for j, t in zip(times[fw], times["torch"])]
-                out[fw]["paired_ratios"] = pairs
-                out[fw]["ratio"] = float(np.median(pairs))
-                out[fw]["ratio_range"] = [float(min(pairs)), float(max(pairs))]
+        for fw in VITJAX:
+            if fw not in workers:
+                continue
+            # ratios[other] = the other pipeline's time / this one's, paired round by round (> 1: vitjax faster)
+            for other in (o for o in workers if o not in VITJAX):
+                pairs = [t / j for j, t in zip(times[fw], times[other])]
+                out[fw].setdefault("ratios", {})[other] = {
+                    "median": float(np.median(pairs)), "range": [float(min(pairs)), float(max(pairs))],
+                    "paired": pairs}
+            if "torch" in workers:  # the eager PyTorch pipeline, Table I's first comparison
+                pairs = out[fw]["ratios"]["torch"]
+                out[fw]["paired_ratios"], out[fw]["ratio"], out[fw]["ratio_range"] = (
+                    pairs["paired"], pairs["median"], pairs["range"])
     finally:
         for w in workers.values():
             w.close()
@@ -267,6 +305,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-torch", action="store_true", help="vitjax rows only")
     parser.add_argument("--torch-960", action="store_true", help="also run PyTorch at 960 (~21 GB)")
     parser.add_argument("--bf16", action="store_true", help="also time vitjax with bf16 matmuls (f32 accumulation)")
+    parser.add_argument("--peers", action="store_true",
+                        help="also time torch.compile, ONNX Runtime and OpenVINO (pip install -e '.[bench]')")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--worker", nargs=3, metavar=("FRAMEWORK", "DEPTH", "R"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -295,6 +335,7 @@ def main(argv=None) -> int:
             frameworks = ["vitjax"] + (["vitjax-bf16"] if args.bf16 else [])
             if not args.no_torch and (r < 960 or args.torch_960):
                 frameworks.append("torch")
+                frameworks += list(PEERS) if args.peers else []
             row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
                    "output": r // 8, "patches": (r // 8) ** 2, "gflop_per_frame": model_flops(depth, r) / 1e9}
             row |= measure_row(depth, r, args.reps, frameworks)
@@ -312,6 +353,10 @@ def main(argv=None) -> int:
             for fw in frameworks:
                 if "error" in row.get(fw, {}):
                     print(f"  {fw}: {row[fw]['error']}", flush=True)
+                elif fw in PEERS and fw in row:
+                    vs = "  ".join(f"{v}/{fw} {row[v]['ratios'][fw]['median']:.2f}" for v in VITJAX
+                                   if fw in row.get(v, {}).get("ratios", {}))
+                    print(f"  {fw:13s} {row[fw]['images_per_s']:8.2f} im/s  {vs}", flush=True)
     if args.json:
         from vitjax import run_record
 

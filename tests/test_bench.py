@@ -58,7 +58,7 @@ def test_a_failing_worker_is_reported_and_the_others_still_run():
     out = bench.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
     assert out["no-such-framework"] == {
         "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
-                 "('vitjax', 'vitjax-bf16', 'torch')"}
+                 "('vitjax', 'vitjax-bf16', 'torch', 'torch-compile', 'onnxruntime', 'openvino-f32', 'openvino')"}
     assert len(out["vitjax"]["times_s"]) == 1 and "ratio" not in out["vitjax"]
 
 
