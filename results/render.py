@@ -253,7 +253,45 @@ def bench(results: Path) -> str:
             f"| {row['model']}", str(row["resolution"]), f"{row['output']}x{row['output']}", f"{row['patches']:,}",
             f"{j['params']:,}", rate(j["images_per_s"]), rate(b["images_per_s"]) if b else "-", torch_ips,
             ratio(j), ratio(b), rss, f"{j['share_of_matmul']:.0%}", theirs]) + " |")
-    return "\n".join(lines)
+    return "\n".join(lines + _peer_table(rows))
+
+
+# nav.bench --peers: the runtimes a deployer would pick instead, by precision (OpenVINO's default is bf16 on AMX).
+PEER_COLUMNS = (("torch-compile", "torch.compile"), ("onnxruntime", "ONNX Runtime"), ("openvino-f32", "OpenVINO f32"),
+                ("openvino", "OpenVINO default"))
+F32_PEERS = ("torch", "torch-compile", "onnxruntime", "openvino-f32")
+
+
+def _peer_table(rows) -> list[str]:
+    """Table I beside the deployment peers (rows measured with --peers): images/s of every pipeline, vitjax f32
+    against the fastest f32 peer and vitjax bf16 against OpenVINO's default precision (paired ratios, min-max)."""
+    rows = [r for r in rows if all("images_per_s" in r.get(p, {}) for p, _ in PEER_COLUMNS)]
+    if not rows:
+        return []
+    precision = sorted({r["openvino"].get("openvino_precision", "?") for r in rows})
+    versions = rows[0]
+    lines = ["", "The same rows beside the runtimes a deployer would pick instead (`nav.bench --peers`): torch "
+             f"{versions['torch-compile']['torch']} `torch.compile`, ONNX Runtime {versions['onnxruntime']['onnxruntime']} "
+             f"and OpenVINO {versions['openvino']['openvino'].split('-')[0]} (its default precision here: "
+             f"{', '.join(precision)}) on an ONNX export of the reference model, inside the same per-frame pipeline. "
+             "Ratios > 1: vitjax faster, paired by round (min-max).", "",
+             "| model | input | vitjax f32 | vitjax bf16 | PyTorch eager | " + " | ".join(n for _, n in PEER_COLUMNS)
+             + " | f32 vs fastest f32 peer | bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 12]
+    for row in rows:
+        j, b = row["vitjax"], row.get("vitjax-bf16", {})
+        best = min(F32_PEERS, key=lambda p: row[p]["median_s"])
+
+        def vs(fw, other):
+            r = fw.get("ratios", {}).get(other)
+            return f"{r['median']:.2f} ({r['range'][0]:.2f}-{r['range'][1]:.2f})" if r else "-"
+
+        share = f"{b['share_of_bf16_matmul']:.0%}" if "share_of_bf16_matmul" in b else "-"
+        lines.append(" | ".join([
+            f"| {row['model']}", str(row["resolution"]), rate(j["images_per_s"]),
+            rate(b["images_per_s"]) if b else "-", rate(row["torch"]["images_per_s"]),
+            *(rate(row[p]["images_per_s"]) for p, _ in PEER_COLUMNS),
+            f"{vs(j, best)} ({dict(PEER_COLUMNS).get(best, 'PyTorch eager')})", vs(b, "openvino"), share]) + " |")
+    return lines
 
 
 def bench_notes(results: Path) -> str:

@@ -150,3 +150,22 @@ def test_parity_report_cli_writes_what_the_renderer_reads(tmp_path, monkeypatch)
     assert all(0 < r["tokens"] <= 1e-4 and 0 < r["attention"] <= 1e-5 for r in rep["vit"])
     table = render.parity(copy)
     assert "| depth | 32x48 tokens / attn |" in table and "\n| 2  | " in table and "for 30x30..40x30 grids" in table
+
+
+def test_peer_table_compares_with_the_fastest_f32_peer_and_openvinos_default():
+    def fw(s, **extra):
+        return {"median_s": s, "images_per_s": 1 / s} | extra
+
+    ratios = {p: {"median": t / 0.02, "range": [t / 0.021, t / 0.019]}
+              for p, t in (("torch", 0.05), ("torch-compile", 0.03), ("onnxruntime", 0.025), ("openvino-f32", 0.04),
+                           ("openvino", 0.01))}
+    row = {"model": "ViT 1 block", "resolution": 240, "vitjax": fw(0.02, ratios=ratios),
+           "vitjax-bf16": fw(0.0125, ratios={"openvino": {"median": 0.8, "range": [0.7, 0.9]}},
+                             share_of_bf16_matmul=0.31),
+           "torch": fw(0.05), "torch-compile": fw(0.03, torch="2.13.0+cpu"), "onnxruntime": fw(0.025, onnxruntime="1.32.0"),
+           "openvino-f32": fw(0.04), "openvino": fw(0.01, openvino="2026.4.1-1-x", openvino_precision="bf16")}
+    lines = render._peer_table([row, {"model": "ViT 3 blocks", "resolution": 240, "vitjax": fw(0.1)}])
+    assert len(lines) == 6  # blank, sentence, blank, header, rule, one row (the row without peers is left out)
+    assert "ONNX Runtime 1.32.0" in lines[1] and "OpenVINO 2026.4.1 (its default precision here: bf16)" in lines[1]
+    assert lines[5] == ("| ViT 1 block | 240 | 50.0 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "
+                        "(ONNX Runtime) | 0.80 (0.70-0.90) | 31% |")
