@@ -4,9 +4,8 @@
 #
 #   bash results/closed_loop.sh ROW [MAP ...]   # one row on the given maps (default: all four)
 #   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
-#   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv (training maps), dtcore (vitjax_loop)
-#   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit1_480_bf16 (vitjax_loop)
-#   bash results/closed_loop.sh vit3_240_bf16   # the CPU preset's ViT-3 (runs/cpu) at 240
+#   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv, dtcore (vitjax_loop)
+#   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16 (vitjax_loop)
 #
 # Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
 # and vitjax_heldout_obstacles. The ViT rows need runs/sim (train.run --preset sim) and runs/cpu (--preset cpu).
@@ -52,9 +51,9 @@ run_row() {  # run_row ROW MAP...
 case "${1:-}" in
   yardstick) for r in privileged privileged_plus007 privileged_minus007; do run_row "$r"; done ;;
   baselines)  # dt-core with its default parameter files on vitjax_loop only: it fails on the grass
-    run_row dtcore_agent; run_row hsv vitjax_loop vitjax_obstacles; run_row dtcore vitjax_loop ;;
-  vit)  # ViT-1 at 480 holds each command ~4 frames and runs ~3x longer: vitjax_loop only
-    run_row vit1_240_bf16; run_row vit1_480_bf16 vitjax_loop ;;
+    run_row dtcore_agent; run_row hsv; run_row dtcore vitjax_loop ;;
+  vit)  # ViT-1 at 480 renders 640x480 frames and holds each command several frames: vitjax_loop only
+    run_row vit1_240_bf16; run_row vit3_240_bf16; run_row vit1_480_bf16 vitjax_loop ;;
   "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ROW [MAP ...]" >&2; exit 2 ;;
   *) row=$1; shift; run_row "$row" "$@" ;;
 esac
