@@ -1,11 +1,14 @@
-"""Read a PyTorch ViT-S/8 checkpoint safely and reduce it to a flat DINO-named dict of numpy arrays.
+"""Read a PyTorch ViT-S/8 or ResNet-50 checkpoint safely and reduce it to a flat DINO-named dict of numpy arrays.
 
 Accepted layouts (all loaded with `torch.load(..., weights_only=True)`, which never runs pickled code):
 - the plain DINO backbone state_dict (`dino_deitsmall8_300ep_pretrain.pth`), and timm's state_dict for
   `vit_small_patch8_224.dino` (same names; a timm classifier `head.weight/bias` is dropped);
 - DINO's training checkpoint: a dict with `teacher` and `student` (the teacher is taken), keys prefixed
   `module.` and/or `backbone.`; the DINO projection head (`head.*` beside `backbone.*`) is dropped;
-- a state_dict wrapped under `state_dict` or `model`.
+- a state_dict wrapped under `state_dict` or `model`;
+- DINO's ResNet-50 (`dino_resnet50_pretrain.pth`): a torchvision resnet50 state_dict without `fc`. BatchNorm's
+  integer `num_batches_tracked` counters are dropped (with momentum 0.1 torch never reads them), and so is a
+  torchvision classifier `fc.weight/bias`.
 DINO's training checkpoint also pickles its `args` as an `argparse.Namespace`: that one plain-data class is
 allowed to the weights-only unpickler; any other class or function in the file is refused.
 """
@@ -93,7 +96,7 @@ def unwrap(obj) -> tuple[dict, str, list[str]]:
     if any(k.startswith("backbone.") for k in sd):  # DINO's MultiCropWrapper: backbone + projection head
         dropped = sorted(k for k in sd if not k.startswith("backbone."))
         sd = {k[len("backbone.") :]: v for k, v in sd.items() if k.startswith("backbone.")}
-    for k in ("head.weight", "head.bias"):  # a timm classifier head, not part of the backbone
+    for k in ("head.weight", "head.bias", "fc.weight", "fc.bias"):  # timm's / torchvision's classifier
         if k in sd:
             dropped.append(k)
             del sd[k]
@@ -132,4 +135,26 @@ def read(path) -> tuple[dict[str, np.ndarray], str, list[str]]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     sd, layout, dropped = unwrap(torch_load(path))
-    return to_numpy(sd), layout, dropped
+    return to_numpy(drop_counters(sd)), layout, dropped
+
+
+def drop_counters(sd: dict) -> dict:
+    """sd without BatchNorm's `<bn>.num_batches_tracked`: integer scalars, no weights. Anything else under that
+    name (a float, a vector) stays and is refused by to_numpy or the key check."""
+    import torch
+
+    def counter(k, v):
+        return (k.endswith(".num_batches_tracked") and isinstance(v, torch.Tensor) and v.ndim == 0
+                and not v.is_floating_point())
+
+    return {k: v for k, v in sd.items() if not counter(k, v)}
+
+
+def family(names) -> str | None:
+    """"vit" (blocks.<i>.*), "resnet" (torchvision's layer1.0.*) or None, from a state_dict's names."""
+    names = list(names)
+    if any(n.startswith("blocks.") for n in names):
+        return "vit"
+    if any(n.startswith("layer1.0.") for n in names):
+        return "resnet"
+    return None

@@ -1,6 +1,11 @@
-"""Write a randomly initialised ViT-S/8 in DINO's exact checkpoint format, a stand-in for the real weights.
+"""Write a randomly initialised ViT-S/8 (or ResNet-50) in DINO's exact checkpoint format, a stand-in for the real weights.
 
     python -m convert.random_dino --out runs/random_dino_vits8.pth [--depth 12] [--seed 0] [--overwrite]
+    python -m convert.random_dino --arch resnet50 --out runs/random_dino_resnet50.pth    # dino_resnet50_pretrain.pth
+
+The ResNet-50 stand-in has torchvision's names and shapes without `fc` (conv1 ... layer4, BatchNorm running
+statistics and int64 num_batches_tracked counters), He-scaled weights and non-trivial statistics
+(convert/torch_resnet_reference.py: resnet50_state_dict).
 
 The file has the keys, shapes and dtypes of `dino_deitsmall8_300ep_pretrain.pth` (a plain state_dict of float32
 tensors) with DINO's initialisation, so the whole pipeline can be tried before the real file is at hand. Its
@@ -53,7 +58,8 @@ def stand_in_owner(path: Path) -> str | None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m convert.random_dino", description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, type=Path)
-    parser.add_argument("--depth", type=int, default=12)
+    parser.add_argument("--arch", choices=("vit", "resnet50"), default="vit")
+    parser.add_argument("--depth", type=int, default=12, help="ViT blocks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing stand-in written by this command")
     args = parser.parse_args(argv)
@@ -66,8 +72,17 @@ def main(argv=None) -> int:
         print(f"random_dino: error: {NEEDS_TORCH}", file=sys.stderr)
         return EXIT_REFUSED
 
-    params = vit.init(jax.random.key(args.seed), vit.ViTConfig(depth=args.depth))
-    state_dict = collections.OrderedDict((k, torch.tensor(v)) for k, v in dino_names.to_dino(params).items())
+    if args.arch == "resnet50":
+        from convert.torch_resnet_reference import resnet50_state_dict
+
+        state_dict = collections.OrderedDict(resnet50_state_dict(args.seed))
+        n = sum(v.numel() for k, v in state_dict.items() if not k.endswith(("running_mean", "running_var",
+                                                                              "num_batches_tracked")))
+        what = f"random DINO ResNet-50, {n:,} parameters"
+    else:
+        params = vit.init(jax.random.key(args.seed), vit.ViTConfig(depth=args.depth))
+        state_dict = collections.OrderedDict((k, torch.tensor(v)) for k, v in dino_names.to_dino(params).items())
+        what = f"random DINO ViT-S/8, {args.depth} blocks, {vit.param_count(params):,} parameters"
     state_dict._metadata = collections.OrderedDict({"": {MARK[0]: MARK[1]}})
     try:
         with atomic_file(args.out, overwrite=args.overwrite, owner=stand_in_owner, flag="--out") as tmp:
@@ -78,7 +93,7 @@ def main(argv=None) -> int:
     except OSError as e:
         print(f"random_dino: error: cannot write {args.out}: {e.strerror or e}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out}: random DINO ViT-S/8, {args.depth} blocks, {vit.param_count(params):,} parameters")
+    print(f"wrote {args.out}: {what}")
     return 0
 
 

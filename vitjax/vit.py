@@ -321,6 +321,10 @@ def config_from_record(record: dict) -> ViTConfig:
 
 def load(path) -> tuple[dict, ViTConfig]:
     """(params, config) from a directory written by `python -m convert.dino_to_flax` (or `save`). No torch."""
-    config = config_from_record(store.read_record(path, store.BACKBONE))
+    record = store.read_record(path, store.BACKBONE)
+    if record.get("family", "vit") != "vit":
+        raise store.CheckpointFormatError(
+            f"{path} holds a {record.get('family')} backbone ({(record.get('config') or {}).get('arch')}), not a ViT")
+    config = config_from_record(record)
     params = store.load_params(path, store.BACKBONE, param_tree.flatten(param_shapes(config)))
     return params, config
