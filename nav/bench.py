@@ -12,7 +12,8 @@ per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - PyTorch: cv2.resize + numpy normalise + the reference ViT forward (convert/torch_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
 With --peers (`pip install -e '.[bench]'`): torch.compile, ONNX Runtime and OpenVINO (f32 and default precision)
-run the same reference network inside the same per-frame pipeline (nav/bench_peers.py).
+run the same reference network inside the same per-frame pipeline (nav/bench_peers.py), paired with vitjax in
+rounds of their own (vitjax's `peer_rounds` in the JSON).
 Timing is paired: each of `--reps` rounds runs a burst of frames (~0.3 s; its mean is the round's time) in
 every worker back to back (the others wait idle), then a 2048^2 f32 matmul in each, so a shared or throttled
 machine slows both sides of a pair alike. Reported: median and spread of the round times, the median of the
@@ -333,12 +334,25 @@ def main(argv=None) -> int:
     for depth in args.depths:
         for r in args.resolutions:
             frameworks = ["vitjax"] + (["vitjax-bf16"] if args.bf16 else [])
+            peers = []
             if not args.no_torch and (r < 960 or args.torch_960):
                 frameworks.append("torch")
-                frameworks += list(PEERS) if args.peers else []
+                peers = list(PEERS) if args.peers else []
             row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
                    "output": r // 8, "patches": (r // 8) ** 2, "gflop_per_frame": model_flops(depth, r) / 1e9}
             row |= measure_row(depth, r, args.reps, frameworks)
+            if peers:
+                # The peers are paired with vitjax in rounds of their own: with all seven pipelines in one round,
+                # eager PyTorch at 480 ran at half its speed (1.06 against 2.35 im/s with vitjax alone or with
+                # the peers alone), a disturbance between processes this benchmark cannot remove.
+                vit_fws = [fw for fw in frameworks if fw in VITJAX]
+                second = measure_row(depth, r, args.reps, vit_fws + peers)
+                for fw in vit_fws:
+                    keep = ("images_per_s", "median_s", "times_s", "ratios")
+                    row[fw]["peer_rounds"] = {k: second[fw][k] for k in keep if k in second[fw]}
+                    row[fw].setdefault("ratios", {}).update(second[fw].get("ratios", {}))
+                row |= {p: second[p] for p in peers}
+                frameworks += peers
             if not args.no_torch and "torch" not in frameworks:
                 row["torch"] = {"skipped": "dense attention; --torch-960 runs it", "estimated_peak_gb": TORCH_960_GB}
             j, b, t = row["vitjax"], row.get("vitjax-bf16", {}), row.get("torch", {})

@@ -105,6 +105,10 @@ def runner(peer: str, depth: int, r: int, head_widths, threads: int, argmax: boo
         opts = ort.SessionOptions()
         opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # ORT's pool threads busy-wait for work after each run by default; in a paired round they would keep
+        # spinning while the other pipelines run and slow them (measured: eager PyTorch at 480 2.35 -> 0.67 im/s).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         run = lambda x: session.run(None, {"image": x})[0]
         info = {"onnxruntime": ort.__version__}

@@ -274,7 +274,7 @@ def _peer_table(rows) -> list[str]:
              f"{versions['torch-compile']['torch']} `torch.compile`, ONNX Runtime {versions['onnxruntime']['onnxruntime']} "
              f"and OpenVINO {versions['openvino']['openvino'].split('-')[0]} (its default precision here: "
              f"{', '.join(precision)}) on an ONNX export of the reference model, inside the same per-frame pipeline. "
-             "Ratios > 1: vitjax faster, paired by round (min-max).", "",
+             "Ratios > 1: vitjax faster, paired by round (min-max; the peers in rounds of their own beside vitjax).", "",
              "| model | input | vitjax f32 | vitjax bf16 | PyTorch eager | " + " | ".join(n for _, n in PEER_COLUMNS)
              + " | f32 vs fastest f32 peer | bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 12]
     for row in rows:

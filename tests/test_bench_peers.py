@@ -87,8 +87,10 @@ def test_tiny_benchmark_with_peers_writes_ratios_and_versions(tmp_path):
     for fw in bench.VITJAX:
         j = row[fw]
         assert set(j["ratios"]) == set(others)
+        assert set(j["peer_rounds"]["ratios"]) == set(bench_peers.PEERS)  # the peers' own paired rounds
         for other in others:
-            paired = [b / a for a, b in zip(j["times_s"], row[other]["times_s"])]  # other's time / vitjax's
+            mine = j["times_s"] if other == "torch" else j["peer_rounds"]["times_s"]
+            paired = [b / a for a, b in zip(mine, row[other]["times_s"])]  # other's time / vitjax's
             assert j["ratios"][other]["paired"] == paired
             assert j["ratios"][other]["median"] == float(np.median(paired))
         assert j["ratio"] == j["ratios"]["torch"]["median"]
