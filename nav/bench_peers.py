@@ -90,6 +90,11 @@ def runner(peer: str, depth: int, r: int, head_widths, threads: int, argmax: boo
 
     model = deployed_model(depth, r, head_widths, argmax)
     if peer == "torch-compile":
+        import torch._inductor.config
+
+        # Inductor compiles in a pool of forked workers by default; this process has JAX loaded (nav.bench,
+        # the tests), and forking a multithreaded JAX process can deadlock. One thread: no fork.
+        torch._inductor.config.compile_threads = 1
         compiled = torch.compile(model)
 
         def run(x):
