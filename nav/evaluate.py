@@ -339,6 +339,7 @@ def main(argv=None) -> int:
     if a.run:
         import vitjax
         from nav.policy import vit_policy
+        from vitjax import backbones
         from vitjax.store import CheckpointFormatError
 
         try:
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
             p.error(str(e))
         dtype = driving_dtype(a.compute_dtype)
         policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype)
-        name, res = f"vit-{model.config.vit.depth}", a.resolution or model.resolution
+        name, res = backbones.name(model.config.backbone), a.resolution or model.resolution
     elif a.baseline == "privileged":  # it needs the obstacles' collision boxes: the simulator first
         from nav.privileged import PrivilegedPolicy, observe
 

@@ -39,7 +39,7 @@ def model_dir(tmp_path_factory):
     key = jax.random.key(0)
     head = heads.init(jax.random.fold_in(key, 1), cfg.head)
     head["4"]["bias"] = head["4"]["bias"].at[6].set(-1e3)
-    params = {"backbone": vit.init(key, cfg.vit), "head": head}
+    params = {"backbone": vit.init(key, cfg.backbone), "head": head}
     out = tmp_path_factory.mktemp("run") / "model"
     segmenter.save(out, params, cfg, tuple(f"c{i}" for i in range(7)), 32, {})
     return out

@@ -28,13 +28,13 @@ def test_execution_is_validated():
     with pytest.raises(ValueError, match="attention_chunk must be a positive int or None"):
         Execution(attention_chunk=0)
     with pytest.raises(TypeError, match="execution must be a vitjax.execution.Execution"):
-        vit.apply({}, jnp.zeros((1, 8, 8, 3)), CFG.vit, execution={"compute_dtype": "bfloat16"})
+        vit.apply({}, jnp.zeros((1, 8, 8, 3)), CFG.backbone, execution={"compute_dtype": "bfloat16"})
 
 
 def test_checkpoints_record_no_execution(params, tmp_path):
     segmenter.save(tmp_path / "m", params, CFG, ("a", "b", "c", "d"), 32, {})
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
-    vit.save(tmp_path / "bb", params["backbone"], CFG.vit, {})
+    vit.save(tmp_path / "bb", params["backbone"], CFG.backbone, {})
     backbone_meta = json.loads((tmp_path / "bb" / "meta.json").read_text())
     for record in (meta["vit"], meta["head"], backbone_meta["config"]):
         assert not set(record) & set(execution.FIELDS), record
@@ -48,11 +48,11 @@ def test_old_checkpoints_with_execution_fields_load(params, tmp_path):
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
     model = vitjax.load(tmp_path / "m")
     assert model.config == CFG and model.execution == Execution()  # a stored compute_dtype is not obeyed
-    vit.save(tmp_path / "bb", params["backbone"], CFG.vit, {})
+    vit.save(tmp_path / "bb", params["backbone"], CFG.backbone, {})
     bb = json.loads((tmp_path / "bb" / "meta.json").read_text())
     bb["config"] |= {"precision": None, "attention_chunk": 256, "compute_dtype": None}
     (tmp_path / "bb" / "meta.json").write_text(json.dumps(bb))
-    assert vit.load(tmp_path / "bb")[1] == CFG.vit
+    assert vit.load(tmp_path / "bb")[1] == CFG.backbone
 
 
 def test_bf16_is_one_argument_and_covers_the_head(params, tmp_path):

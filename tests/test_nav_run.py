@@ -16,7 +16,7 @@ from vitjax import heads, segmenter, vit
 def model_dir(tmp_path_factory):
     cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", 7))
     key = jax.random.key(0)
-    params = {"backbone": vit.init(key, cfg.vit), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
+    params = {"backbone": vit.init(key, cfg.backbone), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
     out = tmp_path_factory.mktemp("run") / "model"
     segmenter.save(out, params, cfg, tuple(f"c{i}" for i in range(7)), 32, {})
     return out

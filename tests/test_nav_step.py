@@ -10,7 +10,7 @@ from vitjax import controller, heads, nav, preprocess, segmenter, vit
 def random_model(resolution=64, depth=1):
     cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=depth), heads.HeadConfig("mlp", 7))
     key = jax.random.key(0)
-    params = {"backbone": vit.init(key, cfg.vit), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
+    params = {"backbone": vit.init(key, cfg.backbone), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
     return segmenter.Segmenter(params, cfg, tuple(range(7)), resolution, {})
 
 

@@ -10,9 +10,11 @@ import pytest
 from train import run_config as rc
 
 # The paper's recipe as README "Training" states it; written out here so a changed default fails loudly.
-README_RECIPE = {"blocks": None, "phase": "both", "head": "mlp", "epochs_head": 200, "epochs_finetune": 200,
+README_RECIPE = {"arch": None, "blocks": None, "phase": "both", "head": "mlp", "epochs_head": 200,
+                 "epochs_finetune": 200,
                  "epoch_size": 1000, "batch_size": 1, "resolution": 480, "lr_head": 1e-3, "lr_finetune": 1e-4,
                  "seed": 0, "workers": 4}
+NONE_MEANS = {"arch": "default vit", "blocks": "default: all"}  # what the help says a None default does
 NON_SETTING_FLAGS = {"--out", "--resume", "--preset", "--kill-at-step"}
 
 
@@ -53,7 +55,7 @@ def test_every_field_has_help_and_the_help_shows_the_default():
     for name, default in README_RECIPE.items():
         text = actions["--" + name.replace("_", "-")].help
         assert text.startswith(rc.FIELDS[name].metadata["help"])
-        assert f"(default: {default})" in text if default is not None else "default: all" in text
+        assert f"(default: {default})" in text if default is not None else NONE_MEANS[name] in text
     assert all("required unless --resume" in actions[f].help for f in ("--data", "--init"))
     assert "cpu: --resolution 128 --blocks 3" in actions["--preset"].help
 

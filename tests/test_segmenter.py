@@ -16,14 +16,14 @@ CFG = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("linear
 @pytest.fixture(scope="module")
 def params():
     k1, k2 = jax.random.split(jax.random.key(0))
-    return {"backbone": vit.init(k1, CFG.vit), "head": heads.init(k2, CFG.head)}
+    return {"backbone": vit.init(k1, CFG.backbone), "head": heads.init(k2, CFG.head)}
 
 
 def test_forward_is_backbone_then_head(params):
     images = np.random.default_rng(0).integers(0, 256, (2, 32, 48, 3), dtype=np.uint8)
     lp = segmenter.log_probs(params, jnp.asarray(images), CFG)
     assert lp.shape == (2, 4, 6, 3)
-    feats = vit.patch_features(params["backbone"], preprocess.normalize_uint8(jnp.asarray(images)), CFG.vit)
+    feats = vit.patch_features(params["backbone"], preprocess.normalize_uint8(jnp.asarray(images)), CFG.backbone)
     np.testing.assert_array_equal(np.asarray(lp), np.asarray(heads.apply(params["head"], feats, CFG.head)))
     normalised = preprocess.normalize_uint8(jnp.asarray(images))  # float input is taken as already normalised
     np.testing.assert_array_equal(np.asarray(segmenter.log_probs(params, normalised, CFG)), np.asarray(lp))

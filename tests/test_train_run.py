@@ -94,7 +94,7 @@ def test_vitjax_load_returns_the_trained_model(uninterrupted, data):
 
     out, _ = uninterrupted
     model = vitjax.load(out)
-    assert model.config.vit.depth == 1 and model.config.head.kind == "mlp" and model.resolution == 32
+    assert model.config.backbone.depth == 1 and model.config.head.kind == "mlp" and model.resolution == 32
     assert model.class_names == synthetic_voc.CLASS_NAMES
     split = voc_dataset.load_split(data, "test")
     image, _ = resize(split.images[0], split.labels[0], 32)

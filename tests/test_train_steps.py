@@ -62,7 +62,7 @@ def setup():
 
     ref = random_reference(depth=1, seed=3)
     cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", C))
-    backbone = dino_names.from_dino({k: v.detach().numpy().copy() for k, v in ref.state_dict().items()}, cfg.vit)
+    backbone = dino_names.from_dino({k: v.detach().numpy().copy() for k, v in ref.state_dict().items()}, cfg.backbone)
     params = {"backbone": backbone, "head": heads.init(jax.random.key(0), cfg.head)}
     return torch, ref, cfg, params
 
@@ -167,7 +167,7 @@ TWO_DEVICES = textwrap.dedent("""
     assert len(jax.devices()) == 2
     cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("mlp", 7))
     k1, k2 = jax.random.split(jax.random.key(0))
-    params = {"backbone": vit.init(k1, cfg.vit), "head": heads.init(k2, cfg.head)}
+    params = {"backbone": vit.init(k1, cfg.backbone), "head": heads.init(k2, cfg.head)}
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, size=(4, 32, 32, 3), dtype=np.uint8)
     labels = rng.integers(-1, 7, size=(4, 4, 4)).astype(np.int32)

@@ -140,7 +140,7 @@ def test_segmenter_module_is_backbone_then_head():
     images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 24, 32, 3), dtype=np.uint8))
     variables = segmenter.PatchSegmenter(cfg).init(jax.random.key(5), images)
     assert set(variables["params"]) == {"backbone", "head"}
-    assert vit.param_shapes(cfg.vit) == jax.tree.map(jnp.shape, variables["params"]["backbone"])
+    assert vit.param_shapes(cfg.backbone) == jax.tree.map(jnp.shape, variables["params"]["backbone"])
     assert heads.param_shapes(cfg.head) == jax.tree.map(jnp.shape, variables["params"]["head"])
     lp = segmenter.PatchSegmenter(cfg).apply(variables, images)
     np.testing.assert_array_equal(np.asarray(lp), np.asarray(segmenter.log_probs(variables["params"], images, cfg)))

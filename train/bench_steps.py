@@ -95,13 +95,13 @@ def main(argv=None) -> int:
         return EXIT_REFUSED
     config = segmenter.SegmenterConfig(vit.ViTConfig(depth=args.blocks), HEAD)
     k1, k2 = jax.random.split(jax.random.key(0))
-    params = {"backbone": vit.init(k1, config.vit), "head": heads.init(k2, config.head)}
+    params = {"backbone": vit.init(k1, config.backbone), "head": heads.init(k2, config.head)}
     print(f"device {jax.devices()[0].device_kind}, {args.blocks} blocks, batch {args.batch_size}")
     rows = []
     for r in args.resolution:
         rng = np.random.default_rng(0)
         images = jnp.asarray(rng.integers(0, 256, (args.batch_size, r, r, 3), dtype=np.uint8))
-        g = r // config.vit.patch_size
+        g = r // config.backbone.patch_size
         labels = jnp.asarray(rng.integers(0, HEAD.num_classes, (args.batch_size, g, g)).astype(np.int32))
         times = {p: time_phase(p, config, params, images, labels, args.steps) for p in steps.PHASES}
         ev = jax.jit(lambda p, x: segmenter.log_probs(p, x, config))

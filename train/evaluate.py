@@ -21,9 +21,10 @@ import numpy as np
 
 from train import loader as loader_lib
 from train import steps, voc_dataset
-from vitjax import metrics, run_record, segmenter, store
+from vitjax import backbones, metrics, run_record, segmenter, store
 from vitjax.cli_exit import EXIT_REFUSED
 from vitjax.output_path import check_writable
+from vitjax.resolution import check_resolution
 
 
 def evaluate(params, config, split, resolution: int, loader, place, batch_size: int = 1, eval_step=None,
@@ -75,6 +76,8 @@ def main(argv=None) -> int:
         for r in args.resolution:
             voc_dataset.check_resolution(r)
         model = segmenter.load(args.run)
+        for r in args.resolution:  # cnn32 takes multiples of 16
+            check_resolution(r, "--resolution", backbones.granularity(model.config.backbone), voc_dataset.DatasetError)
         check_writable(args.json or args.run / f"evaluate_{args.split}.json", "--json")  # before the evaluation
         names = voc_dataset.read_class_names(args.data)
         if list(names) != list(model.class_names):

@@ -2,10 +2,12 @@
 
     python -m train.run --data data/duckietown_sim --init runs/backbone --blocks 3 --out runs/train
     python -m train.run --data data/duckietown_sim --init random --preset cpu --out runs/cpu
+    python -m train.run --data data/duckietown_sim --init random --arch cnn24 --preset cpu --out runs/cpu_cnn24
     python -m train.run --out runs/train --resume
 
---init: a backbone directory (python -m convert.dino_to_flax), `random`, or a run directory (its exported model:
-backbone and head). --phase both (default) trains the head, then finetunes everything starting from the best
+--init: a backbone directory (python -m convert.dino_to_flax: a ViT or a ResNet-50 cut), `random` (--arch vit,
+cnn24 or cnn32; default vit), or a run directory (its exported model: backbone and head). A CNN backbone's
+BatchNorm keeps its running statistics in both phases (train/steps.py says why). --phase both (default) trains the head, then finetunes everything starting from the best
 head checkpoint; --phase head / finetune run one. Every epoch is validated (mAcc / mIoU / F1 over pooled patches);
 orbax keeps the latest and the best checkpoint per phase. --resume continues a killed run exactly: an epoch's
 data and augmentations depend only on (seed, phase, epoch), so a resumed run ends with the same metrics as an
@@ -41,50 +43,67 @@ from tqdm import tqdm
 
 from train import augment, checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps, voc_dataset
 from train import loader as loader_lib
-from vitjax import heads, segmenter, store, vit
+from vitjax import backbones, heads, segmenter, store
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.resolution import check_resolution
 
 REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError, run_metrics.MetricsError,
            run_lock.RunInUse)
 
 
-def _truncate(params, config: vit.ViTConfig, blocks):
-    if blocks is None or blocks == config.depth:
-        return params, config
+def _truncate(entries, config, blocks):
+    """A ViT's first `blocks` blocks (the final norm kept); a ResNet cut has a fixed depth and stays whole."""
+    if not backbones.is_vit(config) or blocks is None or blocks == config.depth:
+        return entries, config
     if blocks > config.depth:
         raise run_config.ConfigError(f"--blocks {blocks}: the backbone has only {config.depth} blocks")
+    params = entries["backbone"]
     params = dict(params, blocks={str(i): params["blocks"][str(i)] for i in range(blocks)})
-    return params, dataclasses.replace(config, depth=blocks)
+    return {"backbone": params}, dataclasses.replace(config, depth=blocks)
+
+
+def _check_arch(cfg: run_config.RunConfig, config, where) -> None:
+    if cfg.arch is not None and cfg.arch != backbones.arch(config):
+        raise run_config.ConfigError(f"--arch {cfg.arch}: {where} holds a {backbones.name(config)} backbone")
 
 
 def initial_params(cfg: run_config.RunConfig, num_classes: int, warn: bool = True):
-    """(params {"backbone", "head"}, SegmenterConfig, source description). warn: about the recipe (a resumed
-    run said it when it started)."""
+    """(params {"backbone", "head"} (+ "batch_stats" for a CNN), SegmenterConfig, source description). warn:
+    about the recipe (a resumed run said it when it started)."""
     key = jax.random.key(cfg.seed)
-    head_cfg = heads.HeadConfig(cfg.head, num_classes)
-    head = heads.init(jax.random.fold_in(key, 1), head_cfg)
     if cfg.init == "random":
         if warn:
-                print("train.run: warning: --init random trains from an untrained backbone; the paper's results need "
+            print("train.run: warning: --init random trains from an untrained backbone; the paper's results need "
                   "the DINO weights (python -m convert.dino_to_flax)", file=sys.stderr)
-        vit_cfg = vit.ViTConfig(depth=cfg.blocks or 12)
-        return {"backbone": vit.init(jax.random.fold_in(key, 0), vit_cfg), "head": head}, \
-            segmenter.SegmenterConfig(vit_cfg, head_cfg), "random"
+        config = run_config.random_backbone(cfg)
+        model_cfg = segmenter.SegmenterConfig(config, _head_config(cfg, config, num_classes))
+        return segmenter.init(key, model_cfg), model_cfg, "random"
     path = Path(cfg.init)
     if (path / "model" / "model.json").is_file() or (path / "model.json").is_file():
         model = segmenter.load(path)
+        _check_arch(cfg, model.config.backbone, f"--init {path}")
+        head_cfg = _head_config(cfg, model.config.backbone, num_classes)
         if model.config.head != head_cfg:
             raise run_config.ConfigError(f"--init {path}: its head {model.config.head} differs from {head_cfg}")
-        backbone, vit_cfg = _truncate(model.params["backbone"], model.config.vit, cfg.blocks)
-        return {"backbone": backbone, "head": model.params["head"]}, segmenter.SegmenterConfig(vit_cfg, head_cfg), \
+        entries = {k: v for k, v in model.params.items() if k != "head"}
+        entries, config = _truncate(entries, model.config.backbone, cfg.blocks)
+        return {**entries, "head": model.params["head"]}, segmenter.SegmenterConfig(config, head_cfg), \
             f"run {path}"
     if not path.is_dir():
         raise run_config.ConfigError(f"--init {path}: no such directory (a backbone dir, a run dir, or random)")
-    backbone, vit_cfg = _truncate(*vit.load(path), cfg.blocks)
+    entries, config = backbones.load(path)
+    _check_arch(cfg, config, f"--init {path}")
+    entries, config = _truncate(entries, config, cfg.blocks)
     if cfg.phase == "finetune" and warn:
         print("train.run: warning: --phase finetune from a backbone starts with an untrained head; the paper "
               "finetunes from the best head checkpoint (--init RUN_DIR of a head run)", file=sys.stderr)
-    return {"backbone": backbone, "head": head}, segmenter.SegmenterConfig(vit_cfg, head_cfg), f"backbone {path}"
+    head_cfg = _head_config(cfg, config, num_classes)
+    head = heads.init(jax.random.fold_in(key, 1), head_cfg)  # segmenter.init's head key
+    return {**entries, "head": head}, segmenter.SegmenterConfig(config, head_cfg), f"backbone {path}"
+
+
+def _head_config(cfg: run_config.RunConfig, backbone, num_classes: int) -> heads.HeadConfig:
+    return heads.HeadConfig(cfg.head, num_classes, dim=backbones.feature_dim(backbone))
 
 
 def check_labelled(data: dict, resolution: int, where) -> None:
@@ -103,13 +122,15 @@ def check_same_run(path, saved: dict, model: dict) -> None:
     """--resume: the model the settings give must be the one config.json recorded (and the checkpoints hold);
     names the setting that differs (an edited config.json), instead of orbax failing on shapes later."""
     now = json.loads(json.dumps(model))  # as config.json holds it (tuples as lists)
-    named = {"vit.depth": "blocks", "head.kind": "head"}  # any other architecture field comes from --init
-    for part in ("vit", "head"):
-        for key in sorted(set(now[part]) | set(saved[part])):
-            if now[part].get(key) != saved[part].get(key):
+    named = {"vit.depth": "blocks", "resnet.arch": "arch", "head.kind": "head"}  # the rest comes from --init
+    for part in (*backbones.RECORD_KEYS.values(), "head"):
+        if part not in now and part not in saved:
+            continue
+        for key in sorted(set(now.get(part) or {}) | set(saved.get(part) or {})):
+            if (now.get(part) or {}).get(key) != (saved.get(part) or {}).get(key):
                 raise run_config.ConfigError(
-                    f"{path}: the settings give model.{part}.{key} = {now[part].get(key)!r}, but the run was made "
-                    f"with {saved[part].get(key)!r} (field {named.get(f'{part}.{key}', 'init')!r} edited?)")
+                    f"{path}: the settings give model.{part}.{key} = {(now.get(part) or {}).get(key)!r}, but the "
+                    f"run was made with {(saved.get(part) or {}).get(key)!r} (field {named.get(f'{part}.{key}', 'init')!r} edited?)")
     if now["init"] != saved["init"]:
         raise run_config.ConfigError(f"{path}: the settings give model.init = {now['init']!r}, but the run was "
                                      f"made with {saved['init']!r} (field 'init' edited?)")
@@ -276,7 +297,8 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
     data = {s: voc_dataset.load_split(cfg.data, s, len(class_names)) for s in ("train", "val", "test")}
     check_labelled(data, cfg.resolution, f"--data {cfg.data}")
     params, model_cfg, source = initial_params(cfg, len(class_names), warn=not resumed)
-    info = {"model": {"vit": dataclasses.asdict(model_cfg.vit), "head": dataclasses.asdict(model_cfg.head),
+    check_resolution(cfg.resolution, "--resolution", backbones.granularity(model_cfg.backbone), run_config.ConfigError)
+    info = {"model": {**backbones.to_record(model_cfg.backbone), "head": dataclasses.asdict(model_cfg.head),
                       "class_names": class_names, "init": source, "settings": run_config.trained_with(cfg)},
             "versions": {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}}
     if not resumed and ((out / "checkpoints").exists() or (out / "metrics.jsonl").exists()):

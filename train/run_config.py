@@ -19,9 +19,14 @@ import types
 import typing
 from pathlib import Path
 
+from vitjax import backbones
+from vitjax.resnet import ARCHS as CNN_ARCHS
 from vitjax.resolution import resolution_error
 
 _MISSING = dataclasses.MISSING
+ARCHS = ("vit", *CNN_ARCHS)
+# Fields added after runs were first written: a config.json without one reads as this value (what those runs had).
+ADDED_FIELDS = {"arch": None}
 
 
 def _setting(default=_MISSING, *, help: str, choices: tuple | None = None, resumable: bool = False):
@@ -48,10 +53,12 @@ class RunConfig:
     data: str = _setting(help="VOC-layout dataset directory", resumable=True)
     out: str = _record(help="run directory (in config.json: where it was created)")
     init: str = _setting(help="backbone dir (python -m convert.dino_to_flax), a run dir, or random")
-    blocks: int | None = _setting(None, help="keep the first N backbone blocks (default: all)")
+    arch: str | None = _setting(None, choices=ARCHS, help="the backbone of --init random (default vit); with a "
+                                "backbone or run dir, a check of what it holds")
+    blocks: int | None = _setting(None, help="keep the first N ViT blocks (default: all); a CNN cut is used whole")
     phase: str = _setting("both", choices=("head", "finetune", "both"),
                           help="both: head, then finetune from the best head checkpoint")
-    head: str = _setting("mlp", choices=("mlp", "linear"), help="mlp: 384-200-100-C; linear: 384-C")
+    head: str = _setting("mlp", choices=("mlp", "linear"), help="mlp: D-200-100-C; linear: D-C (D: 384 ViT, 512 CNN)")
     epochs_head: int = _setting(200, help="epochs of the head phase, backbone frozen")
     epochs_finetune: int = _setting(200, help="epochs of the finetune phase, everything trainable")
     epoch_size: int = _setting(1000, help="images per epoch, drawn with replacement")
@@ -71,7 +78,9 @@ class RunConfig:
         return self.epochs_head if phase == "head" else self.epochs_finetune
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """config.json's settings; a field added later is left out at its old value, so the file keeps the layout
+        runs from before it have (`read` fills it back in)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ADDED_FIELDS or v != ADDED_FIELDS[k]}
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
@@ -166,7 +175,11 @@ def check_model_record(path, record) -> None:
     names = record.get("class_names")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise ConfigError(f"{path}: field 'model.class_names' is {names!r}, not a list of class names (edited?)")
-    for key, kind in (("vit", dict), ("head", dict), ("init", str)):
+    families = [k for k in backbones.RECORD_KEYS.values() if k in record]
+    if len(families) != 1 or not isinstance(record[families[0]], dict):
+        raise ConfigError(f"{path}: field 'model' must hold one backbone record of "
+                          f"{sorted(backbones.RECORD_KEYS.values())}, found {families} (edited?)")
+    for key, kind in (("head", dict), ("init", str)):
         if not isinstance(record.get(key), kind):
             raise ConfigError(f"{path}: field 'model.{key}' is {record.get(key)!r}, not {kind.__name__} (edited?)")
 
@@ -184,6 +197,7 @@ def check_unchanged(path, cfg: RunConfig, record: dict) -> None:
         return  # a run from before the record: only its model (architecture, classes) can be compared
     if not isinstance(recorded, dict):
         raise ConfigError(f"{path}: field 'model.settings' is {recorded!r}, not an object (edited?)")
+    recorded = {**ADDED_FIELDS, **recorded}
     for name, value in trained_with(cfg).items():
         if name not in recorded or recorded[name] != value:
             raise ConfigError(f"{path}: field {name!r} is {value!r}, but the run was started with "
@@ -212,6 +226,7 @@ def read(path) -> tuple[dict, dict]:
     unknown = [k for k in saved if k not in FIELDS and k not in INFO_KEYS]
     if unknown:
         raise ConfigError(f"{path}: unknown field {unknown[0]!r} (edited? the fields are {', '.join(FIELDS)})")
+    saved = {**ADDED_FIELDS, **saved}
     missing = [k for k in FIELDS if k not in saved]
     if missing:
         raise ConfigError(f"{path}: field {missing[0]!r} is missing (edited?)")
@@ -262,8 +277,18 @@ def resolve(args: argparse.Namespace) -> RunConfig:
     if any(name not in given for name in REQUIRED):
         raise ConfigError(f"{' and '.join(map(flag, REQUIRED))} are required (or --resume with an existing --out)")
     cfg = RunConfig(out=str(out), **dict(PAPER) | PRESETS.get(args.preset, {}) | given)
+    arch = cfg.arch if cfg.init == "random" else backbones.arch_in(cfg.init)
+    if arch in CNN_ARCHS:  # a ResNet cut has a fixed depth: a preset's --blocks does not apply to it
+        if "blocks" in given:
+            raise ConfigError(f"--blocks keeps ViT blocks; the {arch} backbone is used whole (drop --blocks)")
+        cfg = dataclasses.replace(cfg, blocks=None)
     check(cfg)
     return cfg
+
+
+def random_backbone(cfg: RunConfig) -> backbones.Config:
+    """The backbone config of --init random: --arch (default the ViT) with --blocks blocks for the ViT."""
+    return backbones.config_for(cfg.arch or "vit", cfg.blocks)
 
 
 def write(cfg: RunConfig, info: dict) -> None:

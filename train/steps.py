@@ -1,6 +1,7 @@
 """Optimisers, the jitted train step over {"params", "opt"}, the eval step, and data-parallel placement.
 
-    params = {"backbone": <vit params>, "head": <head params>}   (vitjax.segmenter)
+    params = {"backbone": <backbone params>, "head": <head params>}   (vitjax.segmenter; a ResNet backbone
+             adds "batch_stats", its BatchNorm running statistics)
     state  = {"params": params, "opt": optax state}
 
 Phases (REFERENCE.md "Segmentation model and training"):
@@ -9,6 +10,12 @@ Phases (REFERENCE.md "Segmentation model and training"):
               (XLA drops the backbone's backward pass: the step costs one forward + the head's backward).
     finetune  AdamW(1e-4, weight_decay 0.01 = torch.optim.AdamW's default) on everything, decaying only >=2-D
               arrays (DINO's rule: no decay on biases and other 1-D params); a fresh optimiser state.
+BatchNorm (ResNet backbones) keeps its running statistics in both phases: they are frozen like the backbone in
+the head phase, and in finetune too, where only BatchNorm's scale and bias train (eval-mode BatchNorm, as
+detectron2's FrozenBatchNorm). Why: the recipe's batch is one frame, so batch statistics would be one image's
+statistics, jumping from step to step and differing from what the robot's single-frame inference sees; the
+statistics the backbone came with (DINO's ImageNet ones) stay what every forward normalises with, in training,
+evaluation and on the robot alike.
 Loss: NLL of the per-patch log-softmax, mean over every patch of the batch whose label is not -1
 (torch.nn.NLLLoss(ignore_index=-1)).
 
@@ -28,7 +35,7 @@ import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from vitjax import execution as execution_lib
-from vitjax import segmenter
+from vitjax import backbones, segmenter
 from vitjax.execution import DEFAULT, Execution
 
 PHASES = ("head", "finetune")
@@ -42,14 +49,21 @@ def decay_mask(params):
     return jax.tree.map(lambda x: np.ndim(x) >= 2, params)
 
 
+def _frozen(params, trained: tuple[str, ...]) -> dict:
+    """The freeze mask: True on every leaf of the top-level entries not in `trained`."""
+    return {k: jax.tree.map(lambda _: k not in trained, v) for k, v in params.items()}
+
+
 def optimizer(phase: str, params, lr: float | None = None) -> optax.GradientTransformation:
     lr = LR[phase] if lr is None else lr
     if phase == "head":
-        freeze = {"backbone": jax.tree.map(lambda _: True, params["backbone"]),
-                  "head": jax.tree.map(lambda _: False, params["head"])}
-        return optax.transforms.selective_transform(optax.adam(lr), freeze_mask=freeze)
+        return optax.transforms.selective_transform(optax.adam(lr), freeze_mask=_frozen(params, ("head",)))
     if phase == "finetune":
-        return optax.adamw(lr, weight_decay=WEIGHT_DECAY, mask=decay_mask(params))
+        tx = optax.adamw(lr, weight_decay=WEIGHT_DECAY, mask=decay_mask(params))
+        if backbones.STATS not in params:
+            return tx
+        # BatchNorm's running statistics are not parameters: zero updates (and no optimiser moments for them).
+        return optax.transforms.selective_transform(tx, freeze_mask=_frozen(params, ("backbone", "head")))
     raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
 
 
@@ -62,8 +76,8 @@ def nll(log_probs, labels):
 
 def loss_fn(params, images, labels, config: segmenter.SegmenterConfig, freeze_backbone: bool,
             execution: Execution = DEFAULT):
-    if freeze_backbone:
-        params = {"backbone": jax.lax.stop_gradient(params["backbone"]), "head": params["head"]}
+    frozen = (backbones.STATS, "backbone") if freeze_backbone else (backbones.STATS,)
+    params = {k: jax.lax.stop_gradient(v) if k in frozen else v for k, v in params.items()}
     total, count = nll(segmenter.log_probs(params, images, config, execution=execution), labels)
     return total / jnp.maximum(count, 1)
 

@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from vitjax import controller, image_resize, preprocess, segmenter, vit
+from vitjax import backbones, controller, image_resize, preprocess, segmenter, vit
 from vitjax.execution import DEFAULT, Execution
 from vitjax.resolution import check_resolution
 
@@ -33,13 +33,14 @@ class NavConfig:
     execution: Execution = DEFAULT  # how the model runs (bf16, precision, attention blocking)
 
     def __post_init__(self):
-        check_resolution(self.resolution, patch=self.model.vit.patch_size)
+        check_resolution(self.resolution, patch=backbones.granularity(self.model.backbone))
 
 
 @dataclasses.dataclass(frozen=True)
 class Pilot:
     """What `step` takes as its `params`: arrays {"model": the model's params, "pos_embed": the backbone's
-    position embedding resized to the pilot's resolution once, (1, 1 + (R/8)^2, 384)} plus the static config."""
+    position embedding resized to the pilot's resolution once, (1, 1 + (R/8)^2, 384), or None for a CNN backbone}
+    plus the static config."""
 
     params: dict
     config: NavConfig
@@ -53,8 +54,8 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     cfg = controller.ControllerConfig(task=task, **controller_args)
     ex = model.execution if compute_dtype is None else model.execution.replace(compute_dtype=compute_dtype)
     config = NavConfig(model.config, cfg, model.resolution if resolution is None else resolution, ex)
-    g = config.resolution // model.config.vit.patch_size
-    pos = vit.pos_embed_for(model.params["backbone"], (g, g), model.config.vit)
+    g = config.resolution // backbones.stride(model.config.backbone)
+    pos = backbones.pos_embed_for(model.params, (g, g), model.config.backbone)  # None for a CNN
     params = model.params
     if ex.compute_dtype is not None:  # the kernels cast once, not on every frame
         params = {k: vit.cast_kernels(v, ex.compute_dtype) for k, v in params.items()}

@@ -35,7 +35,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from vitjax import param_tree
+from vitjax import matmul, param_tree, store
 from vitjax.execution import DEFAULT, Execution
 
 ARCHS = ("cnn24", "cnn32")
@@ -46,8 +46,7 @@ BN_MOMENTUM = 0.1  # torch's: running = (1 - 0.1) * running + 0.1 * batch
 # torchvision's resnet50: (layer, bottleneck width, stride of its first block, blocks). DINO's file has all four.
 RESNET50_LAYERS = (("layer1", 64, 1, 3), ("layer2", 128, 2, 4), ("layer3", 256, 2, 6), ("layer4", 512, 2, 3))
 CUT_BLOCKS = {"cnn24": {"layer1": 3, "layer2": 4}, "cnn32": {"layer1": 3, "layer2": 4, "layer3": 2}}
-FEATURE_DIM = 512  # both cuts end in 512 channels at stride 8
-STRIDE = 8
+FEATURE_DIM = 512  # both cuts end in 512 channels at stride 8 (resolution.PATCH)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,8 +210,6 @@ def _max_pool_3x3_s2(x):
 def _upsample_transposed_1x1_s2(x, kernel, bias, execution: Execution):
     """ConvTranspose2d(kernel 1, stride 2, output_padding 1): each input pixel (i, j) lands at (2i, 2j) of a
     (2H, 2W) map; every other position holds only the bias. x (B, H, W, Cin), kernel (1, 1, Cin, Cout)."""
-    from vitjax import matmul
-
     b, h, w, _ = x.shape
     y = matmul.einsum("bhwi,io->bhwo", x, kernel[0, 0], precision=execution.precision,
                       dtype=execution.compute_dtype)  # (B, H, W, Cout)
@@ -272,8 +269,6 @@ def param_count(variables) -> int:
 def save(out_dir, variables: dict, config: ResNetConfig, source: dict, *, overwrite: bool = False):
     """A backbone directory (vitjax/store.py, DIR/meta.json, "family": "resnet") holding {"params",
     "batch_stats"}, checked against `config`, then written atomically."""
-    from vitjax import store
-
     store.check_shapes(variables, param_tree.flatten(variable_shapes(config)), f"variables do not match {config.arch}")
     record = {"family": "resnet", "config": dataclasses.asdict(config), "param_count": param_count(variables),
               "source": source}
@@ -283,8 +278,6 @@ def save(out_dir, variables: dict, config: ResNetConfig, source: dict, *, overwr
 def load(path) -> tuple[dict, ResNetConfig]:
     """(variables {"params", "batch_stats"}, config) from a directory written by `convert.dino_to_flax --arch
     cnn24|cnn32`. No torch."""
-    from vitjax import store
-
     record = store.read_record(path, store.BACKBONE)
     if record.get("family") != "resnet":
         raise store.CheckpointFormatError(f"{path} holds a ViT backbone, not a ResNet cut")

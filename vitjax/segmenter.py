@@ -1,16 +1,18 @@
 """The trained segmentation model: backbone + head as one Flax module, its functional form, and its bundle on disk.
 
-    params = {"backbone": <vit params>, "head": <heads params>}
-    PatchSegmenter(config, execution).apply({"params": params}, images) -> (B, H/8, W/8, C) log-probabilities
+    params = {"backbone": <backbone params>, "head": <heads params>}      ViT backbone (vitjax/vit.py)
+    params = {"backbone": ..., "batch_stats": ..., "head": ...}           ResNet cut (vitjax/resnet.py)
+    PatchSegmenter(config, execution).apply(variables(params), images) -> (B, H/8, W/8, C) log-probabilities
     log_probs(params, images, config)  the same, as a function
     predict(params, images, config)    -> (B, H/8, W/8) int32 class ids
 
-`images` are (B, H, W, 3) RGB with H, W multiples of 8: uint8 (normalised here with the ImageNet mean/std) or
-float32 already normalised. A trained run exports its best model to RUN/model/ (vitjax/store.py):
+`images` are (B, H, W, 3) RGB with H, W multiples of 8 (cnn32: of 16): uint8 (normalised here with the ImageNet
+mean/std) or float32 already normalised. The backbone is either family (vitjax/backbones.py); the head sees
+(B, H/8, W/8, D) features from both. A trained run exports its best model to RUN/model/ (vitjax/store.py):
 
     RUN/model/params/     orbax (v1) checkpoint of the params dict above
-    RUN/model/model.json  {"format": "vitjax.segmenter", "format_version": 1, "vit": {...}, "head": {...},
-                           "class_names": [...], "resolution": R, "source": {...}}
+    RUN/model/model.json  {"format": "vitjax.segmenter", "format_version": 1, "vit": {...} or "resnet": {...},
+                           "head": {...}, "class_names": [...], "resolution": R, "source": {...}}
 
     import vitjax
     model = vitjax.load("runs/cpu")                              # a run directory (or its model/ directory)
@@ -28,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from vitjax import execution as execution_lib
-from vitjax import heads, param_tree, preprocess, store, vit
+from vitjax import backbones, heads, param_tree, preprocess, store
 from vitjax.execution import DEFAULT, Execution
 
 
@@ -36,8 +38,13 @@ from vitjax.execution import DEFAULT, Execution
 class SegmenterConfig:
     """Architecture of the whole model (what model.json records)."""
 
-    vit: vit.ViTConfig
+    backbone: backbones.Config  # vit.ViTConfig or resnet.ResNetConfig
     head: heads.HeadConfig
+
+    def __post_init__(self):
+        if backbones.feature_dim(self.backbone) != self.head.dim:
+            raise ValueError(f"head input {self.head.dim} != {backbones.name(self.backbone)} features "
+                             f"{backbones.feature_dim(self.backbone)}")
 
 
 class PatchSegmenter(nn.Module):
@@ -50,25 +57,34 @@ class PatchSegmenter(nn.Module):
     def __call__(self, images, *, pos_embed=None):
         if images.dtype == jnp.uint8:
             images = preprocess.normalize_uint8(images)
-        tokens = vit.VisionTransformer(self.config.vit, self.execution, name="backbone")(images, pos_embed=pos_embed)
-        feats = vit.tokens_to_grid(tokens, images.shape, self.config.vit)  # (B, H/8, W/8, 384)
+        feats = backbones.features(self.config.backbone, self.execution, images, pos_embed=pos_embed)  # (B, h, w, D)
         return heads.PatchHead(self.config.head, self.execution, name="head")(feats)
 
 
 def init(key: jax.Array, config: SegmenterConfig) -> dict:
-    """{"backbone": DINO's init, "head": torch.nn.Linear's} with independent keys."""
-    return {"backbone": vit.init(jax.random.fold_in(key, 0), config.vit),
+    """{"backbone": DINO's init (ViT) or torch's (ResNet, + "batch_stats"), "head": torch.nn.Linear's} with
+    independent keys."""
+    return {**backbones.init(jax.random.fold_in(key, 0), config.backbone),
             "head": heads.init(jax.random.fold_in(key, 1), config.head)}
 
 
 def param_shapes(config: SegmenterConfig) -> dict:
-    return {"backbone": vit.param_shapes(config.vit), "head": heads.param_shapes(config.head)}
+    return {**backbones.shapes(config.backbone), "head": heads.param_shapes(config.head)}
+
+
+def variables(params) -> dict:
+    """The Flax variables of `PatchSegmenter` from a param tree: {"params": {"backbone", "head"}} and, for a
+    ResNet, {"batch_stats": {"backbone": ...}}."""
+    out = {"params": {"backbone": params["backbone"], "head": params["head"]}}
+    if backbones.STATS in params:
+        out[backbones.STATS] = {"backbone": params[backbones.STATS]}
+    return out
 
 
 def log_probs(params, images, config: SegmenterConfig, *, execution: Execution | None = None, pos_embed=None):
     """(B, H, W, 3) uint8 or normalised float -> (B, H/8, W/8, C) log-probabilities."""
     model = PatchSegmenter(config, execution_lib.resolve(execution))
-    return model.apply({"params": params}, images, pos_embed=pos_embed)
+    return model.apply(variables(params), images, pos_embed=pos_embed)
 
 
 def predict(params, images, config: SegmenterConfig, *, execution: Execution | None = None, pos_embed=None):
@@ -107,7 +123,7 @@ _log_probs_jit = jax.jit(lambda p, x, c, e: log_probs(p, x, c, execution=e), sta
 def save(out_dir, params, config: SegmenterConfig, class_names, resolution: int, source: dict) -> Path:
     """Write a RUN/model-style directory `out_dir` atomically, replacing an existing one whole."""
     store.check_shapes(params, param_tree.flatten(param_shapes(config)), "params do not match the model config")
-    record = {"vit": dataclasses.asdict(config.vit), "head": dataclasses.asdict(config.head),
+    record = {**backbones.to_record(config.backbone), "head": dataclasses.asdict(config.head),
               "class_names": list(class_names), "resolution": resolution, "source": source}
     return store.save(out_dir, params, store.SEGMENTER, record, overwrite=True)
 
@@ -120,7 +136,7 @@ def load(run_dir, *, execution: Execution | None = None, **execution_fields) -> 
     model_dir = run_dir / "model" if (run_dir / "model").is_dir() else run_dir
     meta = store.read_record(model_dir, store.SEGMENTER)
     try:
-        config = SegmenterConfig(vit.ViTConfig.from_record(meta["vit"]), heads.HeadConfig.from_record(meta["head"]))
+        config = SegmenterConfig(backbones.from_record(meta), heads.HeadConfig.from_record(meta["head"]))
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise store.CheckpointFormatError(f"{model_dir / 'model.json'} has an invalid config: {e}") from None
     params = store.load_params(model_dir, store.SEGMENTER, param_tree.flatten(param_shapes(config)))
