@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from vitjax import attention as attention_lib
 from vitjax import execution as execution_lib
 from vitjax import matmul, param_tree, resolution, store
+from vitjax import drop_path as drop_path_lib
 from vitjax import pos_embed as pos_embed_lib
 from vitjax.execution import DEFAULT, Execution
 from vitjax.layers import Dense, LayerNorm, torch_uniform, trunc_normal_002
@@ -151,31 +152,40 @@ class Mlp(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm block: x + attn(norm1(x)), then x + mlp(norm2(x)). x: (B, N, 384)."""
+    """Pre-norm block: x + attn(norm1(x)), then x + mlp(norm2(x)). x: (B, N, 384). `drop_path` > 0 (training
+    only, the DINO student): each residual branch is stochastic depth (vitjax/drop_path.py), masks drawn apart."""
 
     config: ViTConfig
     execution: Execution = DEFAULT
+    drop_path: float = 0.0
 
     @nn.compact
     def __call__(self, x, keep_attention: str | None = None):
         c, ex = self.config, self.execution
-        x = x + Attention(c, ex, name="attn")(LayerNorm(c.ln_eps, name="norm1")(x), keep_attention)
-        x = x + Mlp(c, ex, name="mlp")(LayerNorm(c.ln_eps, name="norm2")(x))
+
+        def branch(y):
+            return drop_path_lib.drop_path(y, self.drop_path, self.make_rng(drop_path_lib.RNG)) if self.drop_path else y
+
+        x = x + branch(Attention(c, ex, name="attn")(LayerNorm(c.ln_eps, name="norm1")(x), keep_attention))
+        x = x + branch(Mlp(c, ex, name="mlp")(LayerNorm(c.ln_eps, name="norm2")(x)))
         self.sow("intermediates", "tokens", x)
         return x
 
 
 class Blocks(nn.Module):
-    """The first `depth` blocks, named "0", "1", ... like the state_dict's `blocks.<i>`."""
+    """The first `depth` blocks, named "0", "1", ... like the state_dict's `blocks.<i>`; DINO's stochastic depth
+    decay rule gives block i the rate linspace(0, drop_path_rate, depth)[i]."""
 
     config: ViTConfig
     execution: Execution = DEFAULT
+    drop_path_rate: float = 0.0
 
     @nn.compact
     def __call__(self, x, keep_attention: str | None = None):
         last = self.config.depth - 1
+        rates = drop_path_lib.block_rates(self.drop_path_rate, self.config.depth)
         for i in range(self.config.depth):
-            x = Block(self.config, self.execution, name=str(i))(x, keep_attention if i == last else None)
+            x = Block(self.config, self.execution, rates[i], name=str(i))(x, keep_attention if i == last else None)
         return x
 
 
@@ -189,6 +199,7 @@ class VisionTransformer(nn.Module):
 
     config: ViTConfig
     execution: Execution = DEFAULT
+    drop_path_rate: float = 0.0  # stochastic depth in training (the DINO student: 0.1); not architecture
 
     @nn.compact
     def __call__(self, images, *, pos_embed=None, keep_attention: str | None = None):
@@ -207,7 +218,7 @@ class VisionTransformer(nn.Module):
         if pos_embed.shape != (1, 1 + gh * gw, c.dim):
             raise ValueError(f"pos_embed has shape {tuple(pos_embed.shape)}, a {gh}x{gw} grid needs "
                              f"{(1, 1 + gh * gw, c.dim)}")
-        x = Blocks(c, self.execution, name="blocks")(x + pos_embed, keep_attention)
+        x = Blocks(c, self.execution, self.drop_path_rate, name="blocks")(x + pos_embed, keep_attention)
         return LayerNorm(c.ln_eps, name="norm")(x)
 
 

@@ -1,0 +1,169 @@
+"""A PyTorch DINO training step written from the facts of facebookresearch/dino (main_dino.py, utils.py,
+vision_transformer.py): the ground truth train/dino_step.py must match.
+
+    student = MultiCrop(VisionTransformer(...), DINOHead(...))   teacher = the same, loaded from the student
+    loss = DINOLoss(out_dim, n_crops, ...)                       optimizer = AdamW(params_groups(student))
+    dino_step(student, teacher, loss, optimizer, crops, epoch, lr, wd, momentum, clip_grad, freeze_last_layer)
+
+The backbone is convert/torch_reference.py's ViT (DINO's names) with the CLS token as its output; the head has
+DINO's names (mlp.0/2/4, last_layer.weight_g/weight_v through torch.nn.utils.weight_norm). Crops are NCHW,
+normalised, a list: the 2 global crops first (each (B, 3, G, G)), then the local ones. No drop path: stochastic
+depth draws random masks that two frameworks cannot share (vitjax/drop_path.py is tested on its own).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from convert.torch_reference import VisionTransformer
+
+
+class DINOHead(nn.Module):
+    def __init__(self, in_dim, out_dim, hidden_dim=2048, bottleneck_dim=256, norm_last_layer=True):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.GELU(), nn.Linear(hidden_dim, bottleneck_dim))
+        for m in self.mlp:
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02, a=-2.0, b=2.0)
+                nn.init.zeros_(m.bias)
+        with warnings.catch_warnings():  # weight_norm is deprecated for parametrizations, whose names differ
+            warnings.simplefilter("ignore")
+            self.last_layer = nn.utils.weight_norm(nn.Linear(bottleneck_dim, out_dim, bias=False))
+        self.last_layer.weight_g.data.fill_(1)
+        if norm_last_layer:
+            self.last_layer.weight_g.requires_grad = False
+
+    def forward(self, x):
+        x = F.normalize(self.mlp(x), dim=-1, p=2)
+        return self.last_layer(x)
+
+
+class MultiCrop(nn.Module):
+    """utils.MultiCropWrapper: the backbone once per run of same-resolution crops, the head on all outputs."""
+
+    def __init__(self, backbone: VisionTransformer, head: DINOHead):
+        super().__init__()
+        self.backbone, self.head = backbone, head
+
+    def forward(self, crops):
+        feats, start = [], 0
+        sizes = [c.shape[-1] for c in crops]
+        while start < len(crops):
+            end = start
+            while end < len(crops) and sizes[end] == sizes[start]:
+                end += 1
+            tokens, _ = self.backbone(torch.cat(crops[start:end]))
+            feats.append(tokens[:, 0])  # the CLS token
+            start = end
+        return self.head(torch.cat(feats))
+
+
+class DINOLoss(nn.Module):
+    def __init__(self, out_dim, n_crops, teacher_temp_schedule, student_temp=0.1, center_momentum=0.9):
+        super().__init__()
+        self.student_temp, self.center_momentum, self.n_crops = student_temp, center_momentum, n_crops
+        self.register_buffer("center", torch.zeros(1, out_dim))
+        self.teacher_temp_schedule = np.asarray(teacher_temp_schedule)  # per epoch
+
+    def forward(self, student_output, teacher_output, epoch):
+        student_out = (student_output / self.student_temp).chunk(self.n_crops)
+        temp = self.teacher_temp_schedule[epoch]
+        teacher_out = F.softmax((teacher_output - self.center) / temp, dim=-1).detach().chunk(2)
+        total, terms = 0, 0
+        for iq, q in enumerate(teacher_out):
+            for v in range(len(student_out)):
+                if v == iq:  # never a view against itself
+                    continue
+                total += torch.sum(-q * F.log_softmax(student_out[v], dim=-1), dim=-1).mean()
+                terms += 1
+        total /= terms
+        self.update_center(teacher_output)
+        return total
+
+    @torch.no_grad()
+    def update_center(self, teacher_output):
+        batch_center = torch.sum(teacher_output, dim=0, keepdim=True) / len(teacher_output)
+        self.center = self.center * self.center_momentum + batch_center * (1 - self.center_momentum)
+
+
+def params_groups(model):
+    """utils.get_params_groups: no weight decay on biases and 1-D tensors; frozen tensors left out."""
+    regularized, not_regularized = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (not_regularized if name.endswith(".bias") or p.ndim == 1 else regularized).append(p)
+    return [{"params": regularized}, {"params": not_regularized, "weight_decay": 0.0}]
+
+
+def clip_gradients(model, clip):
+    for p in model.parameters():
+        if p.grad is not None:
+            coef = clip / (p.grad.data.norm(2) + 1e-6)
+            if coef < 1:
+                p.grad.data.mul_(coef)
+
+
+def cancel_gradients_last_layer(epoch, model, freeze_last_layer):
+    if epoch >= freeze_last_layer:
+        return
+    for name, p in model.named_parameters():
+        if "last_layer" in name:
+            p.grad = None
+
+
+def dino_step(student, teacher, loss_fn, optimizer, crops, epoch, lr, wd, momentum, clip_grad=3.0,
+              freeze_last_layer=1, grads: dict | None = None) -> float:
+    """One iteration of train_one_epoch (fp32, one process); returns the loss. `grads`: filled with a copy of
+    every clipped gradient {name: array} (what the parity test conditions on)."""
+    for i, group in enumerate(optimizer.param_groups):
+        group["lr"] = lr
+        if i == 0:  # only the first group is regularized
+            group["weight_decay"] = wd
+    teacher_output = teacher(crops[:2])
+    student_output = student(crops)
+    loss = loss_fn(student_output, teacher_output, epoch)
+    optimizer.zero_grad()
+    loss.backward()
+    if clip_grad:
+        clip_gradients(student, clip_grad)
+    if grads is not None:
+        grads.update({n: p.grad.detach().numpy().copy() for n, p in student.named_parameters() if p.grad is not None})
+    cancel_gradients_last_layer(epoch, student, freeze_last_layer)
+    optimizer.step()
+    with torch.no_grad():
+        for param_q, param_k in zip(student.parameters(), teacher.parameters()):
+            param_k.data.mul_(momentum).add_((1 - momentum) * param_q.detach().data)
+    return loss.item()
+
+
+def tiny_models(depth=1, dim=48, heads=3, hidden=96, grid=4, out_dim=64, head_hidden=32, bottleneck=16,
+                norm_last_layer=True, seed=0):
+    """(student, teacher) of a tiny DINO: the teacher a copy of the student, every tensor non-trivial."""
+    torch.manual_seed(seed)
+    student = MultiCrop(VisionTransformer(depth=depth, dim=dim, heads=heads, hidden=hidden, grid=grid),
+                        DINOHead(dim, out_dim, head_hidden, bottleneck, norm_last_layer))
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in student.backbone.named_parameters():  # DINO-like scales, biases and norms not trivial
+            if "norm" in name and name.endswith("weight"):
+                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
+            elif name.endswith("bias"):
+                p.copy_(0.05 * torch.randn(p.shape, generator=g))
+            else:
+                p.copy_(0.1 * torch.randn(p.shape, generator=g))
+        for m in student.head.mlp:
+            if isinstance(m, nn.Linear):
+                m.bias.copy_(0.05 * torch.randn(m.bias.shape, generator=g))
+    teacher = MultiCrop(VisionTransformer(depth=depth, dim=dim, heads=heads, hidden=hidden, grid=grid),
+                        DINOHead(dim, out_dim, head_hidden, bottleneck, norm_last_layer))
+    teacher.load_state_dict(student.state_dict())
+    for p in teacher.parameters():
+        p.requires_grad = False
+    return student, teacher
