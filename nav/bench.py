@@ -4,12 +4,14 @@
     python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
     python -m nav.bench --peers --bf16 --reps 7 --resolutions 240 480 --json results/bench.json  # + deployment peers
+    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 5 --json results/bench_cnn.json  # Table I's CNNs
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
-count, same weights: random DINO-initialised ViT + MLP head), so peak RSS is the pipeline's own. Timed: the whole
+count, random weights of the same network: a ViT cut or, with --cnns, a ResNet-50 cut (nav/bench_models.py),
++ the MLP head), so peak RSS is the pipeline's own. Timed: the whole
 per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
-- PyTorch: cv2.resize + numpy normalise + the reference ViT forward (convert/torch_reference.py, DINO's
+- PyTorch: cv2.resize + numpy normalise + the reference network forward (convert/torch_reference.py, DINO's
   architecture) + nn.Sequential head + argmax + the controller in numpy (as the authors' agent did).
 With --peers (`pip install -e '.[bench]'`): torch.compile, ONNX Runtime and OpenVINO (f32 and default precision)
 run the same reference network inside the same per-frame pipeline (nav/bench_peers.py), paired with vitjax in
@@ -20,7 +22,7 @@ machine slows both sides of a pair alike. Reported: median and spread of the rou
 per-round vitjax/PyTorch ratios, compile time, achieved GFLOP/s (analytic FLOPs) and its median share of the
 same round's matmul GFLOP/s (bf16: also of a 2048^2 bf16 matmul with f32 accumulation), and each vitjax row's
 paired ratio to every other pipeline.
-PyTorch at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960.
+PyTorch's ViT at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960 (the CNNs always run).
 The JSON starts with the run record (command, commit, machine, date: vitjax/run_record.py); results/render.py
 turns results/bench.json and results/bench_960.json into the README's Table I.
 """
@@ -37,34 +39,24 @@ from pathlib import Path
 
 import numpy as np
 
+from nav import bench_models
+from nav.bench_models import model_flops
 from nav.bench_peers import PEERS
-from vitjax import controller, heads, preprocess, vit
+from vitjax import backbones, controller, param_tree, preprocess, resnet
 from vitjax.classes import CLASS_NAMES
 from vitjax.cli_exit import EXIT_REFUSED
 from vitjax.output_path import check_writable
 from vitjax.resolution import resolution_error
 
 ROOT = Path(__file__).resolve().parents[1]
-# Both pipelines run the project's model and controller: the default ViT-S/8, the authors' MLP head over the
-# project's classes, and the deployed lane controller (the PyTorch side re-does the latter in numpy).
-HEAD = heads.HeadConfig("mlp", len(CLASS_NAMES))
-HEAD_WIDTHS = HEAD.widths
+# Every pipeline runs the project's controller: the deployed lane controller (the PyTorch side re-does it in numpy).
+# The networks (the four backbones with the authors' MLP head) are in nav/bench_models.py.
 CONTROL = controller.ControllerConfig(task="lane")
 VITJAX = ("vitjax", "vitjax-bf16")
 FRAMEWORKS = (*VITJAX, "torch", *PEERS)
 # Rough peak of the PyTorch reference at 960 (not measured): its dense (6, 14401, 14401) f32 attention is ~5 GB
 # per matrix, and about four are alive at once (scores, scaled scores, softmax, the previous block's attention).
 TORCH_960_GB = 21
-
-
-def model_flops(depth: int, r: int) -> float:
-    """Multiply-adds x 2 of one forward (ViT + MLP head) at R x R."""
-    v = vit.ViTConfig(depth=depth)
-    n = 1 + (r // v.patch_size) ** 2
-    d, m = v.dim, v.mlp_dim
-    per_block = 2 * n * d * 3 * d + 2 * 2 * n * n * d + 2 * n * d * d + 2 * 2 * n * d * m
-    head = 2 * (n - 1) * sum(a * b for a, b in zip(HEAD_WIDTHS[:-1], HEAD_WIDTHS[1:]))
-    return 2 * (n - 1) * 3 * v.patch_size**2 * d + depth * per_block + head  # patch embedding: 3 * 8 * 8 in
 
 
 def _stats(times):
@@ -86,15 +78,15 @@ def _frame():
     return cv2.resize(rgb, (640, 480), interpolation=cv2.INTER_LINEAR)
 
 
-def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
+def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None):
     """(run one frame, run one 2048^2 f32 matmul, info): `vitjax.nav.step` on the bundled frame."""
     import jax
 
     from vitjax import nav, segmenter
 
-    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=depth), HEAD)
+    cfg = bench_models.segmenter_config(model_token)
     key = jax.random.key(0)
-    params = {"backbone": vit.init(key, cfg.vit), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
+    params = segmenter.init(key, cfg)
     model = segmenter.Segmenter(params, cfg, CLASS_NAMES, r, {})
     pilot = nav.pilot(model, task=CONTROL.task, resolution=r, compute_dtype=compute_dtype)
     frame, phi = jax.device_put(_frame()), nav.initial_state()
@@ -110,7 +102,8 @@ def pipeline_vitjax(depth: int, r: int, compute_dtype: str | None = None):
         stats = jax.devices()[0].memory_stats() or {}
         return {"device_peak_mb": stats["peak_bytes_in_use"] / 2**20} if "peak_bytes_in_use" in stats else {}
 
-    info = {"device": str(jax.devices()[0]), "params": vit.param_count(params), "jax": jax.__version__}
+    trained = {k: v for k, v in params.items() if k != backbones.STATS}  # running statistics are not parameters
+    info = {"device": str(jax.devices()[0]), "params": param_tree.param_count(trained), "jax": jax.__version__}
     run = lambda: jax.block_until_ready(nav.step(pilot, frame, phi))
     return run, lambda: mm(a).block_until_ready(), info, memory, lambda: mm16(a16).block_until_ready()
 
@@ -138,34 +131,30 @@ def numpy_controller(gh: int, gw: int, config: controller.ControllerConfig = CON
     return omega
 
 
-def pipeline_torch(depth: int, r: int):
-    """The authors' per-frame pipeline: cv2 resize, numpy normalise, torch ViT + head, numpy controller."""
+def pipeline_torch(model, r: int):
+    """The authors' per-frame pipeline: cv2 resize, numpy normalise, the torch network + head, numpy controller."""
     import cv2
     import torch
 
-    from convert.torch_reference import VisionTransformer, mlp_head
-
-    torch.manual_seed(0)
-    backbone = VisionTransformer(depth=depth).eval()
-    head = mlp_head(HEAD_WIDTHS).eval()
+    backbone, head = bench_models.torch_network(model)
     mean, std = preprocess.IMAGENET_MEAN, preprocess.IMAGENET_STD
     frame = _frame()
-    g = r // backbone.patch
+    g = r // 8
     control = numpy_controller(g, g)
 
     def run():
         x = cv2.resize(frame, (r, r), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
         x = torch.from_numpy(((x - mean) / std).transpose(2, 0, 1)[None].copy())
         with torch.no_grad():
-            tokens, _ = backbone(x)
-            labels = head(tokens[0, 1:]).argmax(-1).numpy().reshape(g, g)
+            feats = bench_models.torch_patch_features(model, backbone, x)  # (N, D)
+            labels = head(feats).argmax(-1).numpy().reshape(g, g)
         return control(labels)
 
     a = torch.randn(2048, 2048)
     return run, lambda: a @ a, {"threads": torch.get_num_threads(), "torch": torch.__version__}, dict
 
 
-def serve(framework: str, depth: int, r: int) -> int:
+def serve(framework: str, model, r: int) -> int:
     """Worker process: set up and warm up, then answer one stdin command per line with one JSON line:
     `frame` -> mean seconds per pipeline call over one burst, `matmul` -> GFLOP/s of one 2048^2 f32 matmul,
     `matmul_bf16` (vitjax workers) -> the same in bf16 with f32 accumulation, `end` -> peak memory."""
@@ -175,7 +164,7 @@ def serve(framework: str, depth: int, r: int) -> int:
     t0 = time.perf_counter()
     matmul_bf16 = None
     if framework == "torch":
-        run, matmul, info, memory = pipeline_torch(depth, r)
+        run, matmul, info, memory = pipeline_torch(model, r)
     elif framework in PEERS:
         from nav.bench_peers import missing_package, pipeline_peer
 
@@ -185,12 +174,12 @@ def serve(framework: str, depth: int, r: int) -> int:
             return EXIT_REFUSED
 
         g = r // 8
-        run, matmul, info = pipeline_peer(framework, depth, r, _frame(), HEAD_WIDTHS, numpy_controller(g, g),
+        run, matmul, info = pipeline_peer(framework, model, r, _frame(), numpy_controller(g, g),
                                           preprocess.IMAGENET_MEAN, preprocess.IMAGENET_STD)
         memory = dict
     else:
         run, matmul, info, memory, matmul_bf16 = pipeline_vitjax(
-            depth, r, "bfloat16" if framework == "vitjax-bf16" else None)
+            model, r, "bfloat16" if framework == "vitjax-bf16" else None)
     t1 = time.perf_counter()
     run()  # compiles (vitjax) / warms up (torch)
     t2 = time.perf_counter()
@@ -219,8 +208,8 @@ def serve(framework: str, depth: int, r: int) -> int:
 class Worker:
     """One framework's pipeline in its own process (its own peak RSS), driven one repetition at a time."""
 
-    def __init__(self, framework: str, depth: int, r: int):
-        cmd = [sys.executable, "-m", "nav.bench", "--worker", framework, str(depth), str(r)]
+    def __init__(self, framework: str, model, r: int):
+        cmd = [sys.executable, "-m", "nav.bench", "--worker", framework, str(model), str(r)]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, cwd=ROOT)
         self.info = self._read()
@@ -244,14 +233,14 @@ class Worker:
         self.proc.wait()
 
 
-def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
+def measure_row(model, r: int, reps: int, frameworks: list[str]) -> dict:
     """Paired timing: every repetition times each framework back to back (workers wait idle in between), so
     the ratio of each pair sees the same machine conditions; the 2048^2 matmul is timed in each round too."""
     out, workers = {}, {}
     try:
         for fw in frameworks:
             try:
-                workers[fw] = Worker(fw, depth, r)
+                workers[fw] = Worker(fw, model, r)
             except RuntimeError as e:
                 out[fw] = {"error": str(e)}
         times = {fw: [] for fw in workers}
@@ -268,7 +257,7 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
                     out[fw] = {"error": str(e)}
                     w.close()
                     del workers[fw]
-        flops = model_flops(depth, r)
+        flops = model_flops(model, r)
         for fw, w in workers.items():
             res = w.info | _stats(times[fw]) | w.ask("end")
             per_round = [flops / t / 1e9 for t in times[fw]]
@@ -300,7 +289,9 @@ def measure_row(depth: int, r: int, reps: int, frameworks: list[str]) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nav.bench", description=__doc__.split("\n")[0])
-    parser.add_argument("--depths", type=int, nargs="+", default=[1, 3])
+    parser.add_argument("--depths", type=int, nargs="*", default=[1, 3], help="ViT rows (none: --depths alone)")
+    parser.add_argument("--cnns", nargs="*", choices=resnet.ARCHS, default=[],
+                        help="also the paper's CNN rows: the DINO ResNet-50 cuts (cnn24, cnn32)")
     parser.add_argument("--resolutions", type=int, nargs="+", default=[240, 480, 960])
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--no-torch", action="store_true", help="vitjax rows only")
@@ -312,9 +303,11 @@ def main(argv=None) -> int:
     parser.add_argument("--worker", nargs=3, metavar=("FRAMEWORK", "DEPTH", "R"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        return serve(args.worker[0], int(args.worker[1]), int(args.worker[2]))
+        return serve(args.worker[0], bench_models.parse(args.worker[1]), int(args.worker[2]))
     # One line naming the first bad value (the old combined line did not say which flag was wrong).
     errors = [resolution_error(r, "--resolutions") for r in args.resolutions]
+    if "cnn32" in args.cnns:  # its layer3 runs at stride 16
+        errors += [resolution_error(r, "--resolutions (with cnn32)", 16) for r in args.resolutions]
     errors += [f"--depths must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
     errors += [f"--reps must be >= 1, got {args.reps}"] if args.reps < 1 else []
     if args.json:
@@ -331,22 +324,23 @@ def main(argv=None) -> int:
           f"{'ratio':>5s} {'bf16 im/s':>9s} {'ratio':>5s} {'jax MB':>6s} {'torch MB':>8s} {'GFLOP/s':>7s} "
           f"{'matmul':>6s} {'share':>5s}")
     fmt = lambda d, k, f: format(d[k], f) if k in d else "-"
-    for depth in args.depths:
+    for model in [*args.depths, *args.cnns]:
         for r in args.resolutions:
             frameworks = ["vitjax"] + (["vitjax-bf16"] if args.bf16 else [])
             peers = []
-            if not args.no_torch and (r < 960 or args.torch_960):
+            if not args.no_torch and (r < 960 or args.torch_960 or not bench_models.is_vit(model)):
                 frameworks.append("torch")
                 peers = list(PEERS) if args.peers else []
-            row = {"model": f"ViT {depth} block{'s' if depth > 1 else ''}", "depth": depth, "resolution": r,
-                   "output": r // 8, "patches": (r // 8) ** 2, "gflop_per_frame": model_flops(depth, r) / 1e9}
-            row |= measure_row(depth, r, args.reps, frameworks)
+            key = {"depth": model} if bench_models.is_vit(model) else {"arch": model}
+            row = {"model": bench_models.label(model), **key, "resolution": r, "output": r // 8,
+                   "patches": (r // 8) ** 2, "gflop_per_frame": model_flops(model, r) / 1e9}
+            row |= measure_row(model, r, args.reps, frameworks)
             if peers:
                 # The peers are paired with vitjax in rounds of their own: with all seven pipelines in one round,
                 # eager PyTorch at 480 ran at half its speed (1.06 against 2.35 im/s with vitjax alone or with
                 # the peers alone), a disturbance between processes this benchmark cannot remove.
                 vit_fws = [fw for fw in frameworks if fw in VITJAX]
-                second = measure_row(depth, r, args.reps, vit_fws + peers)
+                second = measure_row(model, r, args.reps, vit_fws + peers)
                 for fw in vit_fws:
                     keep = ("images_per_s", "median_s", "times_s", "ratios")
                     row[fw]["peer_rounds"] = {k: second[fw][k] for k in keep if k in second[fw]}

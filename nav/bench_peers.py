@@ -6,8 +6,9 @@ an ONNX export of the same reference model run by ONNX Runtime and by OpenVINO (
 
 Every peer runs the authors' per-frame pipeline around the network, as the eager PyTorch row does: cv2 resize,
 numpy normalise, the network, the numpy controller. The network is `convert.torch_reference`'s ViT with the
-project's MLP head and an argmax, its position embedding resized once for the input size (what an exported
-model has to do: the ONNX graph has a fixed input shape), built from the same seed as the eager row.
+project's MLP head and an argmax (or a ResNet-50 cut of convert.torch_resnet_reference with the same head), a
+ViT's position embedding resized once for the input size (what an exported model has to do: the ONNX graph has
+a fixed input shape), built from the same seed as the eager row (nav/bench_models.py).
 - torch.compile: `torch.compile(model)` (inductor, default mode), run under `torch.no_grad`.
 - ONNX Runtime: `torch.onnx.export` (opset 17, the TorchScript exporter), CPU provider, all graph optimisations,
   intra-op threads = torch's thread count.
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nav import bench_models
+
 PEERS = ("torch-compile", "onnxruntime", "openvino-f32", "openvino")
 # The packages each peer imports beyond torch (the `bench` extra of pyproject.toml pins them).
 PEER_PACKAGES = {"torch-compile": (), "onnxruntime": ("onnx", "onnxruntime"), "openvino-f32": ("onnx", "openvino"),
@@ -38,34 +41,36 @@ def missing_package(peer: str) -> str | None:
 ONNX_OPSET = 17
 
 
-def deployed_model(depth: int, r: int, head_widths, argmax: bool = True):
-    """The reference ViT + MLP head + argmax for one R x R input, position embedding resized once:
-    (1, 3, R, R) float32 -> (N,) int64 labels, N = (R / 8)^2 (argmax=False: the (N, C) log-probabilities)."""
+def deployed_model(model, r: int, argmax: bool = True):
+    """The reference network (nav/bench_models.py: a ViT cut or a ResNet-50 cut) + MLP head + argmax for one
+    R x R input, a ViT's position embedding resized once: (1, 3, R, R) float32 -> (N,) int64 labels,
+    N = (R / 8)^2 (argmax=False: the (N, C) log-probabilities)."""
     import torch
     from torch import nn
 
-    from convert.torch_reference import VisionTransformer, mlp_head
-
-    torch.manual_seed(0)  # the eager row's weights (nav.bench.pipeline_torch builds the same two modules first)
-    backbone = VisionTransformer(depth=depth).eval()
-    head = mlp_head(head_widths).eval()
+    backbone, head = bench_models.torch_network(model)  # the eager row's weights (same seed, same order)
 
     class Deployed(nn.Module):
         def __init__(self):
             super().__init__()
             self.backbone, self.head = backbone, head
-            g = r // backbone.patch
-            with torch.no_grad():  # (1, 1+N, 384), the bicubic resize done here instead of in every frame
-                pos = backbone.interpolate_pos_encoding(g * g, r, r).detach().clone()
-            self.register_buffer("pos", pos)
+            if bench_models.is_vit(model):
+                g = r // backbone.patch
+                with torch.no_grad():  # (1, 1+N, 384), the bicubic resize done here instead of in every frame
+                    pos = backbone.interpolate_pos_encoding(g * g, r, r).detach().clone()
+                self.register_buffer("pos", pos)
 
         def forward(self, x):  # (1, 3, R, R) -> (N,)
             b = self.backbone
-            t = b.patch_embed(x)  # (1, N, 384)
-            t = torch.cat([b.cls_token.expand(x.shape[0], -1, -1), t], dim=1) + self.pos
-            for blk in b.blocks:
-                t, _ = blk(t)
-            logp = self.head(b.norm(t)[0, 1:])  # (N, C)
+            if bench_models.is_vit(model):
+                t = b.patch_embed(x)  # (1, N, 384)
+                t = torch.cat([b.cls_token.expand(x.shape[0], -1, -1), t], dim=1) + self.pos
+                for blk in b.blocks:
+                    t, _ = blk(t)
+                feats = b.norm(t)[0, 1:]  # (N, 384)
+            else:
+                feats = bench_models.torch_patch_features(model, b, x)  # (N, 512)
+            logp = self.head(feats)  # (N, C)
             return logp.argmax(-1) if argmax else logp
 
     return Deployed().eval()
@@ -84,18 +89,18 @@ def export_onnx(model, r: int, path: Path) -> Path:
     return path
 
 
-def runner(peer: str, depth: int, r: int, head_widths, threads: int, argmax: bool = True):
+def runner(peer: str, model, r: int, threads: int, argmax: bool = True):
     """(labels of one (1, 3, R, R) float32 array, version info) for one peer (argmax=False: log-probabilities)."""
     import torch
 
-    model = deployed_model(depth, r, head_widths, argmax)
+    net = deployed_model(model, r, argmax)
     if peer == "torch-compile":
         import torch._inductor.config
 
         # Inductor compiles in a pool of forked workers by default; this process has JAX loaded (nav.bench,
         # the tests), and forking a multithreaded JAX process can deadlock. One thread: no fork.
         torch._inductor.config.compile_threads = 1
-        compiled = torch.compile(model)
+        compiled = torch.compile(net)
 
         def run(x):
             with torch.no_grad():
@@ -103,7 +108,7 @@ def runner(peer: str, depth: int, r: int, head_widths, threads: int, argmax: boo
 
         return run, {"torch": torch.__version__, "torch_compile": "inductor, default mode"}
     tmp = tempfile.TemporaryDirectory(prefix="vitjax_peer_")
-    path = export_onnx(model, r, Path(tmp.name) / "vit.onnx")
+    path = export_onnx(net, r, Path(tmp.name) / "model.onnx")
     if peer == "onnxruntime":
         import onnxruntime as ort
 
@@ -138,13 +143,13 @@ def runner(peer: str, depth: int, r: int, head_widths, threads: int, argmax: boo
     return run, info | {"onnx_opset": ONNX_OPSET}
 
 
-def pipeline_peer(peer: str, depth: int, r: int, frame, head_widths, control, mean, std):
+def pipeline_peer(peer: str, model, r: int, frame, control, mean, std):
     """The per-frame pipeline of nav.bench's PyTorch row with the network run by `peer`:
     (run one frame, one 2048^2 f32 torch matmul, info)."""
     import cv2
     import torch
 
-    net, info = runner(peer, depth, r, head_widths, torch.get_num_threads())
+    net, info = runner(peer, model, r, torch.get_num_threads())
     g = r // 8
 
     def run():

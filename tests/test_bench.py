@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nav import bench
+from nav import bench, bench_models
 from vitjax import controller
 from vitjax.classes import CLASS_ID, CLASS_NAMES
 
@@ -43,7 +43,36 @@ def test_flop_count_matches_a_hand_count():
     # 901 tokens, one block: qkv 2*901*384*1152, attention 2*2*901^2*384, proj 2*901*384^2, mlp 2*2*901*384*1536
     block = 2 * 901 * 384 * 1152 + 4 * 901**2 * 384 + 2 * 901 * 384**2 + 4 * 901 * 384 * 1536
     head = 2 * 900 * (384 * 200 + 200 * 100 + 100 * 7)
-    assert bench.model_flops(1, 240) == 2 * 900 * 192 * 384 + block + head
+    assert bench_models.model_flops(1, 240) == 2 * 900 * 192 * 384 + block + head
+
+
+def test_cnn_flop_count_matches_a_hand_count():
+    # cnn24 at 64: conv1 7x7 3->64 on 32x32; layer1 (3 bottlenecks, width 64) on 16x16; layer2 (4, width 128),
+    # its stride on the first 3x3 (16x16 -> 8x8) and on the projection.
+    conv1 = 2 * 32 * 32 * 49 * 3 * 64
+    l1 = 2 * 16 * 16 * (64 * 64 + 9 * 64 * 64 + 64 * 256 + 64 * 256)  # block 0, with its projection 64->256
+    l1 += 2 * 2 * 16 * 16 * (256 * 64 + 9 * 64 * 64 + 64 * 256)
+    l2 = 2 * (16 * 16 * 256 * 128 + 8 * 8 * (9 * 128 * 128 + 128 * 512 + 256 * 512))
+    l2 += 3 * 2 * 8 * 8 * (512 * 128 + 9 * 128 * 128 + 128 * 512)
+    head = 2 * 64 * (512 * 200 + 200 * 100 + 100 * 7)
+    assert bench_models.model_flops("cnn24", 64) == conv1 + l1 + l2 + head
+    # cnn32 adds layer3[0..1] (width 256, stride 2: 8x8 -> 4x4), the transposed 1x1 conv and the 3x3 refine
+    l3 = 2 * (8 * 8 * 512 * 256 + 4 * 4 * (9 * 256 * 256 + 256 * 1024 + 512 * 1024))
+    l3 += 2 * 4 * 4 * (1024 * 256 + 9 * 256 * 256 + 256 * 1024)
+    up = 2 * 4 * 4 * 1024 * 512 + 2 * 8 * 8 * 9 * 512 * 512
+    assert bench_models.model_flops("cnn32", 64) == conv1 + l1 + l2 + l3 + up + head
+
+
+def test_tiny_cnn_benchmark_row(tmp_path):
+    out = tmp_path / "bench.json"
+    cmd = [sys.executable, "-m", "nav.bench", "--depths", "1", "--cnns", "cnn24", "--resolutions", "64", "--reps",
+           "1", "--no-torch", "--json", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    vit_row, cnn_row = json.loads(out.read_text())["rows"]
+    assert cnn_row["model"] == "CNN (24 layers)" and cnn_row["arch"] == "cnn24" and "depth" not in cnn_row
+    assert cnn_row["vitjax"]["params"] == 1_444_928 + 512 * 200 + 200 + 200 * 100 + 100 + 100 * 7 + 7
+    assert cnn_row["vitjax"]["images_per_s"] > 0 and vit_row["depth"] == 1
 
 
 def test_bad_arguments(capsys):
@@ -52,6 +81,8 @@ def test_bad_arguments(capsys):
     assert err.count("\n") == 1 and "--resolutions must be a positive multiple of 8, got 100" in err
     assert bench.main(["--depths", "13"]) == 2
     assert capsys.readouterr().err == "bench: error: --depths must be 1..12, got 13\n"
+    assert bench.main(["--cnns", "cnn32", "--resolutions", "120"]) == 2
+    assert capsys.readouterr().err == "bench: error: --resolutions (with cnn32) must be a positive multiple of 16, got 120\n"
 
 
 def test_a_failing_worker_is_reported_and_the_others_still_run():
@@ -110,9 +141,11 @@ def test_both_pipelines_use_the_project_constants():
 
     from convert.torch_reference import mlp_head
 
-    head = mlp_head(bench.HEAD_WIDTHS)
-    linear = [(name, m) for name, m in head.named_children() if isinstance(m, torch.nn.Linear)]
-    assert [name for name, _ in linear] == list(bench.HEAD.layer_names)
-    assert [(m.in_features, m.out_features) for _, m in linear] == list(zip(bench.HEAD_WIDTHS, bench.HEAD_WIDTHS[1:]))
-    assert bench.HEAD_WIDTHS == (384, 200, 100, len(CLASS_NAMES))
+    for model, dim in ((1, 384), ("cnn24", 512)):
+        config = bench_models.head_config(model)
+        head = mlp_head(config.widths)
+        linear = [(name, m) for name, m in head.named_children() if isinstance(m, torch.nn.Linear)]
+        assert [name for name, _ in linear] == list(config.layer_names)
+        assert [(m.in_features, m.out_features) for _, m in linear] == list(zip(config.widths, config.widths[1:]))
+        assert config.widths == (dim, 200, 100, len(CLASS_NAMES))
     assert bench.CONTROL == controller.ControllerConfig(task="lane")

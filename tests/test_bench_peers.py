@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nav import bench, bench_peers
+from nav import bench, bench_models, bench_peers
 
 ROOT = Path(__file__).resolve().parents[1]
 # Skipped with the reason where the `bench` extra is not installed (CI installs it: the README's test command).
@@ -20,7 +20,7 @@ needs_peers = pytest.mark.skipif(any(bench_peers.missing_package(p) for p in ben
 def _reference_logp(x):
     import torch
 
-    ref = bench_peers.deployed_model(1, 64, bench.HEAD_WIDTHS, argmax=False)
+    ref = bench_peers.deployed_model(1, 64, argmax=False)
     with torch.no_grad():
         return ref(torch.from_numpy(x)).numpy()  # (64, C)
 
@@ -34,10 +34,10 @@ def test_the_deployed_model_is_the_reference_pipelines_network():
 
     for r in (64, 240):
         torch.manual_seed(0)  # nav.bench.pipeline_torch's construction order
-        backbone, head = VisionTransformer(depth=1).eval(), mlp_head(bench.HEAD_WIDTHS).eval()
+        backbone, head = VisionTransformer(depth=1).eval(), mlp_head(bench_models.head_config(1).widths).eval()
         with torch.no_grad():  # pos_embed is zero at init: give the bicubic resize something to do
             backbone.pos_embed.normal_(generator=torch.Generator().manual_seed(1))
-        model = bench_peers.deployed_model(1, r, bench.HEAD_WIDTHS, argmax=False)
+        model = bench_peers.deployed_model(1, r, argmax=False)
         x = torch.randn(1, 3, r, r, generator=torch.Generator().manual_seed(2))
         with torch.no_grad():
             model.backbone.load_state_dict(backbone.state_dict())
@@ -45,7 +45,7 @@ def test_the_deployed_model_is_the_reference_pipelines_network():
             want = head(backbone(x)[0][0, 1:])
             got = model(x)
         assert torch.equal(got, want)
-        assert bench_peers.deployed_model(1, r, bench.HEAD_WIDTHS)(x).shape == ((r // 8) ** 2,)
+        assert bench_peers.deployed_model(1, r)(x).shape == ((r // 8) ** 2,)
 
 
 @needs_peers
@@ -56,12 +56,12 @@ def test_each_peer_runs_the_reference_network(peer, atol):
     bf16 rounding, and its reported precision says which it chose."""
     x = np.random.default_rng(0).standard_normal((1, 3, 64, 64)).astype(np.float32)
     want = _reference_logp(x)
-    run, info = bench_peers.runner(peer, 1, 64, bench.HEAD_WIDTHS, threads=2, argmax=False)
+    run, info = bench_peers.runner(peer, 1, 64, threads=2, argmax=False)
     got = np.asarray(run(x))
     assert got.shape == want.shape
     assert np.abs(got - want).max() <= atol
     if peer != "torch-compile":  # the exported graph ends in ArgMax (torch.compile's argmax is torch's own)
-        labels_run, _ = bench_peers.runner(peer, 1, 64, bench.HEAD_WIDTHS, threads=2)
+        labels_run, _ = bench_peers.runner(peer, 1, 64, threads=2)
         labels = np.asarray(labels_run(x))
         assert labels.shape == (64,) and np.mean(labels == want.argmax(-1)) >= (1.0 if atol < 1e-3 else 0.9)
     if peer == "openvino-f32":
@@ -105,3 +105,30 @@ def test_a_peer_without_its_package_is_one_line(monkeypatch, capsys):
     assert bench.serve("onnxruntime", 1, 64) == 2
     assert capsys.readouterr().err == ("bench worker: onnxruntime needs the package 'no_such_package_vitjax': "
                                        "pip install -e '.[bench]'\n")
+
+
+@pytest.mark.parametrize("arch", ["cnn24", "cnn32"])
+def test_the_deployed_cnn_is_the_eager_pipelines_network(arch):
+    """The exported CNN network gives the eager row's log-probabilities (same seed, same modules), and its
+    patch order is the ViT's: row-major over the (R/8, R/8) grid."""
+    import torch
+
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(2))
+    backbone, head = bench_models.torch_network(arch)
+    with torch.no_grad():
+        want = head(bench_models.torch_patch_features(arch, backbone, x))  # what the eager row computes
+        got = bench_peers.deployed_model(arch, 64, argmax=False)(x)
+        grid = head(backbone(x)[0].permute(1, 2, 0))  # (8, 8, C): cell (i, j) of the stride-8 map
+    assert torch.equal(got, want)
+    torch.testing.assert_close(got.reshape(8, 8, -1), grid, rtol=1e-5, atol=1e-5)
+
+
+@needs_peers
+def test_onnxruntime_runs_the_cnn_network():
+    import torch
+
+    x = np.random.default_rng(0).standard_normal((1, 3, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        want = bench_peers.deployed_model("cnn24", 64, argmax=False)(torch.from_numpy(x)).numpy()
+    run, _ = bench_peers.runner("onnxruntime", "cnn24", 64, threads=2, argmax=False)
+    assert np.abs(np.asarray(run(x)) - want).max() <= 1e-4
