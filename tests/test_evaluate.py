@@ -335,3 +335,37 @@ def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
     (run,) = data["runs"]
     # 20 s x 30 fps = 600 frames, the last command's hold (2 frames) may run one over; or a lap within them
     assert run["completed"] == 1 or (600 <= run["steps"] <= 601 and run["laps"][-1]["unfinished"])
+
+
+@pytest.fixture(scope="module")
+def cnn_run(tmp_path_factory):
+    """The CPU preset with the paper's 24-layer CNN backbone (`--arch cnn24`), shortened like `trained_run`."""
+    from train import run as train_run
+
+    run = tmp_path_factory.mktemp("run") / "cnn24"
+    data = Path(__file__).resolve().parents[1] / "data" / "duckietown_sim"
+    assert train_run.main(["--data", str(data), "--init", "random", "--arch", "cnn24", "--preset", "cpu",
+                           "--resolution", "64", "--epochs-head", "1", "--epochs-finetune", "1",
+                           "--epoch-size", "16", "--workers", "1", "--out", str(run)]) == 0
+    return run
+
+
+@needs_sim
+def test_cpu_preset_cnn_trains_evaluates_and_drives_a_lap(cnn_run, tmp_path):
+    from train import evaluate as train_evaluate
+
+    data = Path(__file__).resolve().parents[1] / "data" / "duckietown_sim"
+    scores = tmp_path / "scores.json"
+    assert train_evaluate.main(["--run", str(cnn_run), "--data", str(data), "--resolution", "64", "128",
+                                "--workers", "1", "--json", str(scores)]) == 0
+    results = json.loads(scores.read_text())["results"]
+    assert results["64"]["patches"] == 15 * 64 and results["128"]["patches"] == 15 * 256  # the 15 test frames
+    out_json = tmp_path / "cnn.json"
+    r = run_cli("--run", str(cnn_run), "--scene", "lane", "--outer", "1", "--resolution", "64",
+                "--sim-resolution", "160x120", "--max-seconds", "90", "--latency-frames", "1",
+                "--json", str(out_json), timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out_json.read_text())
+    assert data["model"] == "cnn24" and data["source"] == str(cnn_run)
+    (run,) = data["runs"]
+    assert run["completed"] == 1, run  # the harness puts the robot back after an excursion: a lap gets driven

@@ -13,8 +13,8 @@ from train import run_config as rc
 README_RECIPE = {"arch": None, "blocks": None, "phase": "both", "head": "mlp", "epochs_head": 200,
                  "epochs_finetune": 200,
                  "epoch_size": 1000, "batch_size": 1, "resolution": 480, "lr_head": 1e-3, "lr_finetune": 1e-4,
-                 "seed": 0, "workers": 4}
-NONE_MEANS = {"arch": "default vit", "blocks": "default: all"}  # what the help says a None default does
+                 "compute_dtype": None, "seed": 0, "workers": 4}
+NONE_MEANS = {"arch": "default vit", "blocks": "default: all", "compute_dtype": "default float32"}  # what the help says a None default does
 NON_SETTING_FLAGS = {"--out", "--resume", "--preset", "--kill-at-step"}
 
 

@@ -16,6 +16,7 @@ from conftest import PARITY
 from convert import dino_names
 from train import steps
 from vitjax import heads, preprocess, segmenter, vit
+from vitjax.execution import Execution
 
 R = 32  # 4x4 patches
 C = 7
@@ -149,6 +150,28 @@ def test_finetune_step_matches_torch_adamw(setup):
     assert float(np.abs(back["blocks.0.attn.qkv.weight"] - init["blocks.0.attn.qkv.weight"]).max()) > 5e-5
 
 
+@pytest.mark.parametrize("phase", steps.PHASES)
+def test_bf16_train_step_keeps_float32_master_weights(setup, phase):
+    """compute_dtype bf16: the matmul inputs are bf16 (f32 accumulation), everything the optimiser holds is f32,
+    and the step is the f32 step up to bf16 rounding."""
+    _, _, cfg, params = setup
+    images, labels = map(jnp.asarray, _batch(2))
+    out = {}
+    for dtype in (None, "bfloat16"):
+        tx = steps.optimizer(phase, params)
+        step = steps.make_train_step(cfg, tx, phase, Execution(compute_dtype=dtype))
+        state, m = step(steps.init_state(jax.tree.map(jnp.copy, params), tx), images, labels)
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(state) if jnp.issubdtype(x.dtype, jnp.floating))
+        out[dtype] = (float(m["loss"]), state["params"])
+    assert abs(out["bfloat16"][0] - out[None][0]) / out[None][0] < 1e-2
+    moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in
+             zip(jax.tree.leaves(out["bfloat16"][1]), jax.tree.leaves(params))]
+    assert max(moved) > 5e-5  # it trained
+    diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in
+               zip(jax.tree.leaves(out["bfloat16"][1]), jax.tree.leaves(out[None][1])))
+    assert diff < 2.5 * steps.LR[phase]  # Adam's first move is ~lr per element: bf16 may flip only tiny ones
+
+
 def test_weight_decay_mask_follows_dino():
     cfg = vit.ViTConfig(depth=1)
     params = {"backbone": vit.param_shapes_as_arrays(cfg),
@@ -206,7 +229,7 @@ def test_two_fake_devices_give_the_same_loss_as_one():
 def test_bench_steps_tiny_with_torch(capsys, tmp_path):
     from train import bench_steps
 
-    argv = ["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch", "--json", str(tmp_path / "s.json")]
+    argv = ["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch", "--bf16", "--json", str(tmp_path / "s.json")]
     assert bench_steps.main(argv) == 0
     out = capsys.readouterr().out
     assert "32x32: head step" in out and out.count("patches/s, ratio") == 2
@@ -217,3 +240,5 @@ def test_bench_steps_tiny_with_torch(capsys, tmp_path):
     for p in row["phases"].values():
         assert p["vitjax_patches_per_s"] == pytest.approx(16 / p["vitjax_s"])
         assert p["ratio"] == pytest.approx(p["torch_s"] / p["vitjax_s"])
+        assert p["vitjax_bf16_patches_per_s"] == pytest.approx(16 / p["vitjax_bf16_s"])
+    assert out.count("bf16 step") == 2

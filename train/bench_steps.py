@@ -1,14 +1,15 @@
 """Time one train step per phase (and the eval step) at given resolutions, on whatever device jax sees.
 
     python -m train.bench_steps --resolution 240 480 --blocks 3 [--batch-size 1] [--steps 5] [--torch] [--json F]
-    python -m train.bench_steps --resolution 480 --blocks 3 --torch --json results/train_steps.json   # the README's
+    python -m train.bench_steps --resolution 480 --blocks 3 --torch --bf16 --json results/train_steps.json   # README
 
 Random backbone and data (timing does not depend on the weights); the first call (compilation) is excluded.
 --torch also times the same steps in PyTorch (the reference ViT of convert/torch_reference.py + an
 nn.Sequential MLP head, NLL; head phase: backbone under no_grad, Adam on the head; finetune: AdamW on all), in
 the same process and thread count, and prints patches/s of both and their ratio. --json writes the run record
 (command, commit, machine, date: vitjax/run_record.py) and per resolution {"resolution", "patches", "forward_s",
-"phases": {phase: {"vitjax_s", "vitjax_patches_per_s"[, "torch_s", "torch_patches_per_s", "ratio"]}}}.
+"phases": {phase: {"vitjax_s", "vitjax_patches_per_s"[, "torch_s", "torch_patches_per_s", "ratio"]
+[, "vitjax_bf16_s", "vitjax_bf16_patches_per_s"]}}}. --bf16 times the steps with bf16 matmul inputs too.
 """
 
 from __future__ import annotations
@@ -26,14 +27,15 @@ from train import steps
 from vitjax import heads, preprocess, run_record, segmenter, vit
 from vitjax.classes import CLASS_NAMES
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.execution import Execution
 from vitjax.resolution import resolution_error
 
 HEAD = heads.HeadConfig("mlp", len(CLASS_NAMES))  # the authors' MLP head over the project's classes, both sides
 
 
-def time_phase(phase, config, params, images, labels, n):
+def time_phase(phase, config, params, images, labels, n, compute_dtype=None):
     tx = steps.optimizer(phase, params)
-    step = steps.make_train_step(config, tx, phase)
+    step = steps.make_train_step(config, tx, phase, Execution(compute_dtype=compute_dtype))
     state = steps.init_state(jax.tree.map(jnp.copy, params), tx)
     state, m = step(state, images, labels)  # compile
     jax.block_until_ready(m["loss"])
@@ -81,6 +83,8 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--torch", action="store_true", help="also time the PyTorch reference train steps")
+    parser.add_argument("--bf16", action="store_true",
+                        help="also time the bf16 train steps (bf16 matmul inputs, f32 master weights)")
     parser.add_argument("--json", type=Path, default=None, help="write the timings and the run record here")
     args = parser.parse_args(argv)
     # One line naming the first bad value (the old combined line did not say which).
@@ -115,6 +119,11 @@ def main(argv=None) -> int:
               f"forward {fwd * 1e3:.1f} ms")
         patches = args.batch_size * g**2
         phases = {p: {"vitjax_s": t, "vitjax_patches_per_s": patches / t} for p, t in times.items()}
+        if args.bf16:
+            for phase in steps.PHASES:
+                t = time_phase(phase, config, params, images, labels, args.steps, "bfloat16")
+                phases[phase] |= {"vitjax_bf16_s": t, "vitjax_bf16_patches_per_s": patches / t}
+                print(f"  {phase}: bf16 step {t * 1e3:.1f} ms ({times[phase] / t:.2f}x float32)")
         if args.torch:
             for phase in steps.PHASES:
                 t = time_torch(phase, args.blocks, images, labels, args.steps)

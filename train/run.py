@@ -45,6 +45,7 @@ from train import augment, checkpoints, evaluate, plots, run_config, run_lock, r
 from train import loader as loader_lib
 from vitjax import backbones, heads, segmenter, store
 from vitjax.cli_exit import EXIT_REFUSED
+from vitjax.execution import Execution
 from vitjax.resolution import check_resolution
 
 REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError, run_metrics.MetricsError,
@@ -237,7 +238,7 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
     epochs = cfg.epochs(phase)
     if start < epochs:
         state = place.state(ck.load(start, abstract) if start else steps.init_state(params, tx))
-    step = steps.make_train_step(model_cfg, tx, phase)
+    step = steps.make_train_step(model_cfg, tx, phase, Execution(compute_dtype=cfg.compute_dtype))
     eval_step = steps.make_eval_step(model_cfg)
     patches = cfg.batch_size * (cfg.resolution // 8) ** 2
     n_steps = cfg.epoch_size // cfg.batch_size

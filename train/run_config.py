@@ -26,7 +26,7 @@ from vitjax.resolution import resolution_error
 _MISSING = dataclasses.MISSING
 ARCHS = ("vit", *CNN_ARCHS)
 # Fields added after runs were first written: a config.json without one reads as this value (what those runs had).
-ADDED_FIELDS = {"arch": None}
+ADDED_FIELDS = {"arch": None, "compute_dtype": None}
 
 
 def _setting(default=_MISSING, *, help: str, choices: tuple | None = None, resumable: bool = False):
@@ -66,6 +66,9 @@ class RunConfig:
     resolution: int = _setting(480, help="square training input, a multiple of 8")
     lr_head: float = _setting(1e-3, help="Adam learning rate of the head phase")
     lr_finetune: float = _setting(1e-4, help="AdamW (weight decay 0.01) learning rate of the finetune phase")
+    compute_dtype: str | None = _setting(None, choices=("bfloat16",),
+                                         help="matmul inputs of the train steps (default float32); master weights, "
+                                              "optimiser and accumulation stay float32, validation runs in float32")
     seed: int = _setting(0, help="init, data order and augmentations")
     workers: int = _setting(4, help="host threads preparing batches", resumable=True)
     preset: str | None = _record(None, help="defaults for the flags not given explicitly")
