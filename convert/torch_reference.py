@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -96,6 +97,21 @@ class VisionTransformer(nn.Module):
         for blk in self.blocks[: n_blocks or len(self.blocks)]:
             x, attn = blk(x)
         return self.norm(x), attn
+
+
+def head_from_params(head_params: dict) -> nn.Sequential:
+    """The authors' nn.Sequential head holding the weights of a vitjax head's params ({"0": {kernel (in, out),
+    bias}, "2": ..., ...}: Linear weight = kernel transposed)."""
+    names = sorted(head_params, key=int)
+    widths = [np.asarray(head_params[names[0]]["kernel"]).shape[0]]
+    widths += [np.asarray(head_params[n]["kernel"]).shape[1] for n in names]
+    head = mlp_head(widths)
+    linear = [m for m in head if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for lin, name in zip(linear, names):
+            lin.weight.copy_(torch.from_numpy(np.asarray(head_params[name]["kernel"]).T.copy()))
+            lin.bias.copy_(torch.from_numpy(np.array(head_params[name]["bias"])))
+    return head
 
 
 def mlp_head(widths) -> nn.Sequential:

@@ -45,19 +45,6 @@ def reference():
     return torch, ref, config, params
 
 
-def _torch_head(torch, head_params):
-    layers = []
-    names = sorted(head_params, key=int)
-    for i, name in enumerate(names):
-        k = np.asarray(head_params[name]["kernel"])
-        lin = torch.nn.Linear(*k.shape)
-        with torch.no_grad():
-            lin.weight.copy_(torch.from_numpy(k.T.copy()))
-            lin.bias.copy_(torch.from_numpy(np.array(head_params[name]["bias"])))
-        layers += [lin, torch.nn.ReLU()] if i < len(names) - 1 else [lin]
-    return torch.nn.Sequential(*layers, torch.nn.LogSoftmax(dim=-1))
-
-
 def _torch_loss(torch, ref, head, images, labels):
     x = torch.from_numpy(np.asarray(preprocess.normalize_uint8(images))).permute(0, 3, 1, 2).contiguous()
     lp = head(ref(x).permute(0, 2, 3, 1))  # (B, h, w, C)
@@ -74,7 +61,9 @@ def _ours_as_torch(params) -> dict:
 def test_finetune_step_matches_torch_adamw_with_frozen_statistics(reference):
     torch, ref, config, params = reference
     images, labels = _batch(0)
-    head_t = _torch_head(torch, params["head"])
+    from convert import torch_reference
+
+    head_t = torch_reference.head_from_params(params["head"])
     named = list(ref.named_parameters()) + [(f"head.{n}", p) for n, p in head_t.named_parameters()]
     opt = torch.optim.AdamW([{"params": [p for _, p in named if p.ndim >= 2]},
                              {"params": [p for _, p in named if p.ndim < 2], "weight_decay": 0.0}],
@@ -189,10 +178,16 @@ def test_train_run_random_cnn_then_continue_from_its_model(data, tmp_path):
     assert saved["model"]["resnet"] == {"arch": "cnn24"} and saved["model"]["head"]["dim"] == 512
     model = segmenter.load(out)
     assert model.config.backbone == resnet.ResNetConfig("cnn24") and model.resolution == 32
-    # the head phase kept the random backbone's statistics, and so did finetune (frozen in both phases)
+    # the random backbone's statistics were measured on the first training frames, then kept by the head phase
+    # and by finetune (frozen in both phases)
+    from train import run as train_run
+    from train import voc_dataset
+
     fresh = segmenter.init(jax.random.key(0), model.config)
-    for a, b in zip(jax.tree.leaves(model.params["batch_stats"]), jax.tree.leaves(fresh["batch_stats"])):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    split = voc_dataset.load_split(data, "train", len(voc_dataset.read_class_names(data)))
+    calibrated = train_run.calibrate_statistics(fresh, model.config, split, 32)
+    for a, b in zip(jax.tree.leaves(model.params["batch_stats"]), jax.tree.leaves(calibrated["batch_stats"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
     again = _train("--data", data, "--init", out, "--phase", "finetune", "--out", tmp_path / "again", *TINY)
     assert again.returncode == 0, again.stderr[-3000:]
     assert segmenter.load(tmp_path / "again").config == model.config
@@ -233,3 +228,30 @@ def test_arch_that_contradicts_the_backbone_dir_is_refused(data, tmp_path):
     proc = _train("--data", data, "--init", tmp_path / "bb", "--arch", "cnn24", "--out", tmp_path / "x", *TINY)
     assert proc.returncode == 2, proc.stderr
     assert f"--arch cnn24: --init {tmp_path / 'bb'} holds a vit-1 backbone" in proc.stderr
+
+
+def test_calibrated_statistics_are_what_train_mode_batchnorm_measures():
+    """One train-mode pass over the frames: the eval-mode forward with the measured statistics normalises every
+    BatchNorm's input as the train-mode forward does (batch statistics, up to n/(n-1) in the variance)."""
+    torch = pytest.importorskip("torch")
+    from convert import resnet_names
+    from convert.torch_resnet_reference import ResNet50Cut
+
+    config = resnet.ResNetConfig("cnn24")
+    variables = resnet.init(jax.random.key(0), config)
+    images = jax.random.normal(jax.random.key(1), (3, 32, 48, 3))
+    measured = resnet.calibrated_statistics(variables, config, images)
+    # torch: momentum None = the cumulative average, which after one batch is that batch's statistics
+    ref = ResNet50Cut("cnn24")
+    ref.load_state_dict({k: torch.from_numpy(v) for k, v in resnet_names.to_torchvision(variables).items()}, strict=False)
+    for m in ref.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None
+    ref.train()
+    with torch.no_grad():
+        ref(torch.from_numpy(np.asarray(images)).permute(0, 3, 1, 2).contiguous())
+    ours = resnet_names.to_torchvision(measured)
+    for k, v in ref.state_dict().items():
+        if k.endswith(("running_mean", "running_var")):
+            np.testing.assert_allclose(ours[k], v.numpy(), rtol=2e-4, atol=2e-5)
+    assert float(np.abs(ours["layer2.3.bn3.running_var"] - 1).max()) > 0.1  # not the (0, 1) it started from

@@ -29,21 +29,6 @@ def _batch(seed=0, b=2):
     return images, labels
 
 
-def _torch_model(ref, head_params):
-    import torch
-
-    layers = []
-    names = sorted(head_params, key=int)
-    for i, name in enumerate(names):
-        k = np.asarray(head_params[name]["kernel"])
-        lin = torch.nn.Linear(*k.shape)
-        with torch.no_grad():
-            lin.weight.copy_(torch.from_numpy(k.T.copy()))
-            lin.bias.copy_(torch.from_numpy(np.array(head_params[name]["bias"])))
-        layers += [lin, torch.nn.ReLU()] if i < len(names) - 1 else [lin]
-    return torch.nn.Sequential(*layers, torch.nn.LogSoftmax(dim=-1))
-
-
 def _torch_loss(ref, head, images, labels):
     import torch
 
@@ -84,7 +69,9 @@ def _head_diff(state, head_t):
 def test_head_step_matches_torch_adam(setup):
     torch, ref, cfg, params = setup
     images, labels = _batch(0)
-    head_t = _torch_model(ref, params["head"])
+    from convert import torch_reference
+
+    head_t = torch_reference.head_from_params(params["head"])
     for p in ref.parameters():
         p.requires_grad_(False)
     opt = torch.optim.Adam(head_t.parameters(), lr=1e-3)
@@ -110,7 +97,9 @@ def test_head_step_matches_torch_adam(setup):
 def test_finetune_step_matches_torch_adamw(setup):
     torch, ref, cfg, params = setup
     images, labels = _batch(1)
-    head_t = _torch_model(ref, params["head"])
+    from convert import torch_reference
+
+    head_t = torch_reference.head_from_params(params["head"])
     named = list(ref.named_parameters()) + [(f"head.{n}", p) for n, p in head_t.named_parameters()]
     decay = [p for n, p in named if p.ndim >= 2]  # DINO's get_params_groups rule
     no_decay = [p for n, p in named if p.ndim < 2]

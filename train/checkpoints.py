@@ -129,21 +129,25 @@ def _rank(metrics):
 
 
 class PhaseCheckpoints:
+    """A phase's checkpoints: the latest and the best (validation mAcc) epoch are kept."""
+
     def __init__(self, directory):
         self.directory = Path(directory).absolute()
-        policies = training.preservation_policies
         try:
             with orbax_quiet():
                 self._ckptr = training.Checkpointer(
                     self.directory,
                     save_decision_policy=training.save_decision_policies.FixedIntervalPolicy(1),
-                    preservation_policy=policies.AnyPreservationPolicy(
-                        [policies.LatestN(1), policies.BestN(get_metric_fn=_rank, n=1)]
-                    ),
+                    preservation_policy=self._preservation(),
                     cleanup_tmp_directories=True,  # remove what a killed save left behind
                 )
         except Exception as e:
             raise CheckpointError(f"cannot open the checkpoints in {self.directory}: {reason(e)}", reason(e)) from None
+
+    @staticmethod
+    def _preservation():
+        policies = training.preservation_policies
+        return policies.AnyPreservationPolicy([policies.LatestN(1), policies.BestN(get_metric_fn=_rank, n=1)])
 
     def held(self) -> dict:
         """{epoch: its metrics (None if orbax has none)} of every checkpoint orbax holds, ascending."""
@@ -163,12 +167,13 @@ class PhaseCheckpoints:
         scored = [c for c in self._ckptr.checkpoints if c.metrics]
         return dict(max(scored, key=lambda c: _rank(c.metrics)).metrics) if scored else None
 
-    def save(self, epoch: int, state, val_macc: float) -> None:
+    def save(self, epoch: int, state, val_macc: float | None) -> None:
         """Atomic (orbax renames a finished temporary directory), so a failed save keeps the earlier checkpoints."""
         host = jax.tree.map(np.asarray, state)  # copies to host: `state` may be donated by the next step
+        metrics = None if val_macc is None else {"val_macc": float(val_macc), "epoch": int(epoch)}
         try:
             with orbax_quiet():
-                saved = self._ckptr.save(epoch, host, metrics={"val_macc": float(val_macc), "epoch": int(epoch)})
+                saved = self._ckptr.save(epoch, host, metrics=metrics)
         except Exception as e:
             raise CheckpointError(f"cannot save checkpoint {self.directory / str(epoch)}: {reason(e)}; the earlier "
                                   "checkpoints are kept", reason(e)) from None
@@ -241,3 +246,15 @@ def abstract(tree):
     """ShapeDtypeStruct leaves on the first device, keeping the container types (optax NamedTuples)."""
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=device), tree)
+
+
+class LatestCheckpoint(PhaseCheckpoints):
+    """Only the newest epoch's state, unscored (a DINO pretraining run: DINO's checkpoint.pth):
+    `save(epoch, state)`."""
+
+    @staticmethod
+    def _preservation():
+        return training.preservation_policies.LatestN(1)
+
+    def save(self, epoch: int, state, val_macc: float | None = None) -> None:
+        super().save(epoch, state, val_macc)

@@ -39,8 +39,8 @@ from tqdm import tqdm
 from train import checkpoints, dino_schedules, dino_step, frame_source, multicrop, plots, pretrain_config, run_lock
 from train import loader as loader_lib
 from train import run_metrics
-from train.pretrain_checkpoints import LatestCheckpoint
-from train.run import _write_whole
+from train.checkpoints import LatestCheckpoint
+from train.run import write_whole
 from train.steps import Placement
 from vitjax import dino_head, dino_model, store, vit
 from vitjax.atomic_dir import OutputRefused, check_output
@@ -104,11 +104,11 @@ def write_curves(out: Path, records: list[dict]) -> None:
     """curves.json ({name: per-epoch values}) and curves.png (loss, teacher temperature, teacher momentum)."""
     epochs = [r["epoch"] for r in records]
     data = {"epoch": epochs} | {k: [r[k] for r in records] for k in CURVES}
-    _write_whole(out / "curves.json", lambda p: p.write_text(json.dumps(data, indent=1) + "\n"))
+    write_whole(out / "curves.json", lambda p: p.write_text(json.dumps(data, indent=1) + "\n"))
     panels = [plots._panel({name: (epochs, data[key])}, title, []) for key, name, title in
               (("loss", "loss", "DINO loss per epoch"), ("teacher_temp", "teacher temp", "teacher temperature"),
                ("momentum", "momentum", "teacher EMA momentum"))]
-    _write_whole(out / "curves.png", lambda p: cv2.imwrite(str(p), np.concatenate(panels)[:, :, ::-1]))
+    write_whole(out / "curves.png", lambda p: cv2.imwrite(str(p), np.concatenate(panels)[:, :, ::-1]))
 
 
 def export(out: Path, state, model: dino_step.DinoModel, cfg, epochs: int, source: str) -> list[str]:

@@ -7,8 +7,9 @@
 
 --init: a backbone directory (python -m convert.dino_to_flax: a ViT or a ResNet-50 cut), `random` (--arch vit,
 cnn24 or cnn32; default vit), or a run directory (its exported model: backbone and head). A CNN backbone's
-BatchNorm keeps its running statistics in both phases (train/steps.py says why). --phase both (default) trains the head, then finetunes everything starting from the best
-head checkpoint; --phase head / finetune run one. Every epoch is validated (mAcc / mIoU / F1 over pooled patches);
+BatchNorm keeps its running statistics in both phases (train/steps.py says why); a random CNN's are first
+measured on the first training frames (calibrate_statistics). --phase both (default) trains the head, then
+finetunes everything starting from the best head checkpoint; --phase head / finetune run one. Every epoch is validated (mAcc / mIoU / F1 over pooled patches);
 orbax keeps the latest and the best checkpoint per phase. --resume continues a killed run exactly: an epoch's
 data and augmentations depend only on (seed, phase, epoch), so a resumed run ends with the same metrics as an
 uninterrupted one. Outputs in --out: config.json, metrics.jsonl, curves.png, checkpoints/, model/ (best model of
@@ -43,7 +44,7 @@ from tqdm import tqdm
 
 from train import augment, checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps, voc_dataset
 from train import loader as loader_lib
-from vitjax import backbones, heads, segmenter, store
+from vitjax import backbones, heads, preprocess, resnet, segmenter, store
 from vitjax.cli_exit import EXIT_REFUSED
 from vitjax.execution import Execution
 from vitjax.resolution import check_resolution
@@ -52,7 +53,7 @@ REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFor
            run_lock.RunInUse)
 
 
-def _truncate(entries, config, blocks):
+def truncate(entries, config, blocks):
     """A ViT's first `blocks` blocks (the final norm kept); a ResNet cut has a fixed depth and stays whole."""
     if not backbones.is_vit(config) or blocks is None or blocks == config.depth:
         return entries, config
@@ -87,20 +88,34 @@ def initial_params(cfg: run_config.RunConfig, num_classes: int, warn: bool = Tru
         if model.config.head != head_cfg:
             raise run_config.ConfigError(f"--init {path}: its head {model.config.head} differs from {head_cfg}")
         entries = {k: v for k, v in model.params.items() if k != "head"}
-        entries, config = _truncate(entries, model.config.backbone, cfg.blocks)
+        entries, config = truncate(entries, model.config.backbone, cfg.blocks)
         return {**entries, "head": model.params["head"]}, segmenter.SegmenterConfig(config, head_cfg), \
             f"run {path}"
     if not path.is_dir():
         raise run_config.ConfigError(f"--init {path}: no such directory (a backbone dir, a run dir, or random)")
     entries, config = backbones.load(path)
     _check_arch(cfg, config, f"--init {path}")
-    entries, config = _truncate(entries, config, cfg.blocks)
+    entries, config = truncate(entries, config, cfg.blocks)
     if cfg.phase == "finetune" and warn:
         print("train.run: warning: --phase finetune from a backbone starts with an untrained head; the paper "
               "finetunes from the best head checkpoint (--init RUN_DIR of a head run)", file=sys.stderr)
     head_cfg = _head_config(cfg, config, num_classes)
     head = heads.init(jax.random.fold_in(key, 1), head_cfg)  # segmenter.init's head key
     return {**entries, "head": head}, segmenter.SegmenterConfig(config, head_cfg), f"backbone {path}"
+
+
+CALIBRATION_FRAMES = 16  # the training frames a random CNN backbone's BatchNorm statistics are measured on
+
+
+def calibrate_statistics(params: dict, model_cfg, split, resolution: int) -> dict:
+    """A random ResNet cut's BatchNorm running statistics measured on the first CALIBRATION_FRAMES training
+    frames (resized as for evaluation, no augmentation; vitjax.resnet.calibrated_statistics). A random backbone's
+    (0, 1) statistics match none of its activations, and the statistics stay frozen while training."""
+    n = min(len(split), CALIBRATION_FRAMES)
+    images = np.stack([augment.resize(split.images[i], split.labels[i], resolution)[0] for i in range(n)])
+    variables = {"params": params["backbone"], "batch_stats": params[backbones.STATS]}
+    variables = resnet.calibrated_statistics(variables, model_cfg.backbone, preprocess.normalize_uint8(images))
+    return {**params, backbones.STATS: variables["batch_stats"]}
 
 
 def _head_config(cfg: run_config.RunConfig, backbone, num_classes: int) -> heads.HeadConfig:
@@ -188,7 +203,7 @@ def resume_points(cfg, params) -> tuple[dict, list, list]:
     return start, aside, warnings
 
 
-def _write_whole(path: Path, write) -> None:
+def write_whole(path: Path, write) -> None:
     """write(tmp) then rename over `path`: a failed write (a full disk) keeps the previous file, never half of one.
     The temporary name keeps the suffix, from which cv2 picks the image format."""
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
@@ -271,7 +286,7 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
               f"{record['step_s'] * 1e3:.0f} ms/step", file=sys.stderr)
         log.append(record)
         ck.save(epoch, state, val["macc"])
-        _write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
+        write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
     best = ck.best_epoch
     if best is None:
         raise checkpoints.CheckpointError(f"{ck.directory} holds no checkpoint with its validation score")
@@ -298,6 +313,8 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
     data = {s: voc_dataset.load_split(cfg.data, s, len(class_names)) for s in ("train", "val", "test")}
     check_labelled(data, cfg.resolution, f"--data {cfg.data}")
     params, model_cfg, source = initial_params(cfg, len(class_names), warn=not resumed)
+    if cfg.init == "random" and backbones.STATS in params:  # deterministic: a resumed run computes the same
+        params = calibrate_statistics(params, model_cfg, data["train"], cfg.resolution)
     check_resolution(cfg.resolution, "--resolution", backbones.granularity(model_cfg.backbone), run_config.ConfigError)
     info = {"model": {**backbones.to_record(model_cfg.backbone), "head": dataclasses.asdict(model_cfg.head),
                       "class_names": class_names, "init": source, "settings": run_config.trained_with(cfg)},
@@ -334,9 +351,9 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
     finally:
         loader.close()
     test |= {"split": "test", "resolution": cfg.resolution, "phase": best["phase"], "epoch": best["epoch"]}
-    _write_whole(out / "test_metrics.json", lambda path: path.write_text(json.dumps(test, indent=2) + "\n"))
-    _write_whole(out / "predictions.png", lambda path: plots.predictions(shown, path))
-    _write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
+    write_whole(out / "test_metrics.json", lambda path: path.write_text(json.dumps(test, indent=2) + "\n"))
+    write_whole(out / "predictions.png", lambda path: plots.predictions(shown, path))
+    write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
     return test
 
 

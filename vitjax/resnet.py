@@ -256,6 +256,17 @@ def _flat_shapes(config: ResNetConfig) -> tuple:
     return tuple((coll, tuple(param_tree.shapes(tree).items())) for coll, tree in abstract.items())
 
 
+def calibrated_statistics(variables: dict, config: ResNetConfig, images) -> dict:
+    """`variables` with BatchNorm running statistics measured on `images` (B, H, W, 3) normalised: what each
+    BatchNorm sees when every earlier one normalises with its own measured statistics, i.e. one train-mode pass
+    (batch mean, unbiased batch variance). For a random backbone, whose (0, 1) statistics match nothing."""
+    _, updated = ResNetBackbone(config, train=True).apply(variables, images, mutable=["batch_stats"])
+    # the pass moved each statistic by BN_MOMENTUM towards the batch's: recover the batch's own value
+    measured = jax.tree.map(lambda new, old: (new - (1 - BN_MOMENTUM) * old) / BN_MOMENTUM,
+                            updated["batch_stats"], variables["batch_stats"])
+    return {**variables, "batch_stats": measured}
+
+
 def variable_shapes(config: ResNetConfig) -> dict:
     """{"params": nested shapes, "batch_stats": nested shapes} of the cut, read off the module."""
     return {coll: param_tree.unflatten(dict(items)) for coll, items in _flat_shapes(config)}
