@@ -8,10 +8,11 @@ the README is left as written. Blocks and their sources:
 
     parity       results/parity.json         python -m convert.parity_report --json results/parity.json
     closed-loop  results/closed_loop/*.json  python -m nav.evaluate ... --json results/closed_loop/NAME.json
-    bench        results/bench.json, results/bench_960.json   python -m nav.bench ... --json results/bench.json
+    bench        results/bench*.json, results/quality/  python -m nav.bench ... --json results/bench.json (results/table_i.py)
     bench-notes  the same, results/bf16_agreement.json        python -m train.evaluate ... --compute-dtype bfloat16
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
+    ssl          results/ssl_vs_random.json  python -m train.ssl_compare --ssl RUN/backbone ... --json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -20,86 +21,20 @@ renderer reads JSON and writes text, so it runs (and the README test passes) wit
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import re
 import sys
 import textwrap
 from pathlib import Path
 
+from results.formats import ResultsError, describe, load, origin, paper_number, rate, sci, span  # noqa: F401
+from results.table_i import _peer_table, bench, bench_notes  # noqa: F401
+
 RESULTS = Path(__file__).resolve().parent
 README = RESULTS.parent / "README.md"
 MARKER = re.compile(r"<!-- results:(?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /results:(?P=name) -->", re.S)
 
-ISA_NAMES = {"avx512_bf16": "AVX512-BF16", "amx_bf16": "AMX"}  # what decides the bf16 speed-up
 WIDTH = 115  # the README's prose line length; table rows are never wrapped
-
-
-class ResultsError(ValueError):
-    """A results file is missing or lacks what a table needs; the message names the file."""
-
-
-def load(results: Path, name: str) -> dict:
-    path = results / name
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ResultsError(f"{path} is missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ResultsError(f"{path} is not valid JSON: {e}") from None
-
-
-# ---- number formats (one place, so a table keeps its look when its numbers change) ----
-
-def sci(x: float, digits: int = 1) -> str:
-    """3.3e-6 style: no exponent padding, no plus sign."""
-    mantissa, exponent = f"{x:.{digits}e}".split("e")
-    return f"{mantissa}e{int(exponent)}"
-
-
-def rate(x: float) -> str:
-    """Images per second: three significant figures, at most two decimals (27.8, 4.21, 0.06)."""
-    return f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
-
-
-def span(lo: float, hi: float, fmt: str) -> str:
-    a, b = format(lo, fmt), format(hi, fmt)
-    return a if a == b else f"{a}-{b}"
-
-
-def paper_number(x) -> str:
-    return x if isinstance(x, str) else f"{x:g}"
-
-
-def describe(machine: dict) -> str:
-    """'2-vCPU Intel Xeon (AVX512-BF16, AMX), 24 GB, no GPU[, note]' from a run record's machine."""
-    cpu = re.sub(r"\((R|TM)\)", "", machine.get("cpu_model") or "unknown CPU")
-    cpu = re.sub(r"\s+(Processor|CPU)$", "", " ".join(cpu.split()))
-    isa = [ISA_NAMES[f] for f in ISA_NAMES if f in (machine.get("isa") or [])]
-    parts = [f"{machine.get('cpus')}-vCPU {cpu}" + (f" ({', '.join(isa)})" if isa else "")]
-    if machine.get("ram_gb") is not None:
-        parts.append(f"{machine['ram_gb']:.0f} GB")
-    parts.append(", ".join(machine.get("gpus") or []) or "no GPU")
-    if machine.get("note"):
-        parts.append(machine["note"])
-    return ", ".join(parts)
-
-
-def origin(records: dict[str, dict]) -> str:
-    """'From `results/a.json` and `results/b.json` (commit 128b752; transcribed ...).' for {file: record}."""
-    groups: dict[str, list[str]] = {}
-    for name, rec in records.items():
-        commit = (rec.get("commit") or "unknown commit")[:7]
-        how = ("transcribed from the README of that commit, raw output not kept" if rec.get("provenance")
-               else f"{rec.get('date', '')[:10]}" + (", uncommitted changes" if rec.get("dirty") else ""))
-        groups.setdefault(f"commit {commit}; {how}", []).append(f"`results/{name}`")
-    clauses = []
-    for what, files in groups.items():
-        folders = {f.rsplit("/", 1)[0] for f in files}
-        if len(files) > 2 and len(folders) == 1:  # a folder of runs: name the folder, not every file
-            files = [f"{folders.pop()}/`"]
-        clauses.append(f"{' and '.join(files)} ({what})")
-    return f"From {'; '.join(clauses)}."
-
 
 # ---- blocks ----
 
@@ -217,122 +152,6 @@ def closed_loop(results: Path) -> str:
     return "\n".join(lines + ["", origin(records)])
 
 
-def _bench_rows(results: Path):
-    files = {name: load(results, name) for name in ("bench.json", "bench_960.json")}
-    rows = sorted((row for rec in files.values() for row in rec["rows"]), key=lambda r: (r["depth"], r["resolution"]))
-    return files, rows
-
-
-def bench(results: Path) -> str:
-    files, rows = _bench_rows(results)
-    paper = {(p["depth"], p["resolution"]): p for p in load(results, "paper.json")["table_i"]}
-    main = files["bench.json"]
-    machines = {describe(rec["machine"]) for rec in files.values()}
-    lines = [f"Measured on a {' / '.join(sorted(machines))} (ranges below are the min-max of the paired ratios over "
-             f"{main['reps']} rounds). " + origin(files), "",
-             "| model | input | output | patches | params (ViT+head) | vitjax f32 im/s | vitjax bf16 im/s | PyTorch im/s "
-             "| ratio f32 | ratio bf16 | peak RSS vitjax / PyTorch | f32 share of matmul | paper CPU / GPU (i7 16 "
-             "threads / RTX 3060) |", "|" + "---|" * 13]
-    for row in rows:
-        j, b, t = row["vitjax"], row.get("vitjax-bf16", {}), row.get("torch", {})
-
-        def ratio(fw):
-            if "ratio" not in fw:
-                return "-"
-            lo, hi = fw.get("ratio_range") or (min(fw["paired_ratios"]), max(fw["paired_ratios"]))
-            return f"{fw['ratio']:.2f} ({lo:.2f}-{hi:.2f})"
-
-        if "images_per_s" in t:
-            torch_ips, rss = rate(t["images_per_s"]), f"{j['peak_rss_mb']:,.0f} / {t['peak_rss_mb']:,.0f} MB"
-        else:
-            torch_ips = f"not run (~{t['estimated_peak_gb']} GB)" if "estimated_peak_gb" in t else "not run"
-            rss = f"{j['peak_rss_mb']:,.0f} MB / -"
-        p = paper.get((row["depth"], row["resolution"]))
-        theirs = f"{paper_number(p['cpu_images_per_s'])} / {paper_number(p['gpu_images_per_s'])}" if p else "-"
-        lines.append(" | ".join([
-            f"| {row['model']}", str(row["resolution"]), f"{row['output']}x{row['output']}", f"{row['patches']:,}",
-            f"{j['params']:,}", rate(j["images_per_s"]), rate(b["images_per_s"]) if b else "-", torch_ips,
-            ratio(j), ratio(b), rss, f"{j['share_of_matmul']:.0%}", theirs]) + " |")
-    return "\n".join(lines + _peer_table(rows))
-
-
-# nav.bench --peers: the runtimes a deployer would pick instead, by precision (OpenVINO's default is bf16 on AMX).
-PEER_COLUMNS = (("torch-compile", "torch.compile"), ("onnxruntime", "ONNX Runtime"), ("openvino-f32", "OpenVINO f32"),
-                ("openvino", "OpenVINO default"))
-F32_PEERS = ("torch", "torch-compile", "onnxruntime", "openvino-f32")
-
-
-def _peer_table(rows) -> list[str]:
-    """Table I beside the deployment peers (rows measured with --peers): images/s of every pipeline, vitjax f32
-    against the fastest f32 peer and vitjax bf16 against OpenVINO's default precision (paired ratios, min-max)."""
-    rows = [r for r in rows if all("images_per_s" in r.get(p, {}) for p, _ in PEER_COLUMNS)]
-    if not rows:
-        return []
-    precision = sorted({r["openvino"].get("openvino_precision", "?") for r in rows})
-    versions = rows[0]
-    lines = ["", "The same rows beside the runtimes a deployer would pick instead (`nav.bench --peers`): torch "
-             f"{versions['torch-compile']['torch']} `torch.compile`, ONNX Runtime {versions['onnxruntime']['onnxruntime']} "
-             f"and OpenVINO {versions['openvino']['openvino'].split('-')[0]} (its default precision here: "
-             f"{', '.join(precision)}) on an ONNX export of the reference model, inside the same per-frame pipeline. "
-             "Ratios > 1: vitjax faster, paired by round (min-max; the peers in rounds of their own beside vitjax).", "",
-             "| model | input | vitjax f32 | vitjax bf16 | PyTorch eager | " + " | ".join(n for _, n in PEER_COLUMNS)
-             + " | f32 vs fastest f32 peer | bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 12]
-    for row in rows:
-        j, b = row["vitjax"], row.get("vitjax-bf16", {})
-        best = min(F32_PEERS, key=lambda p: row[p]["median_s"])
-
-        def vs(fw, other):
-            r = fw.get("ratios", {}).get(other)
-            return f"{r['median']:.2f} ({r['range'][0]:.2f}-{r['range'][1]:.2f})" if r else "-"
-
-        share = f"{b['share_of_bf16_matmul']:.0%}" if "share_of_bf16_matmul" in b else "-"
-        lines.append(" | ".join([
-            f"| {row['model']}", str(row["resolution"]), rate(j["images_per_s"]),
-            rate(b["images_per_s"]) if b else "-", rate(row["torch"]["images_per_s"]),
-            *(rate(row[p]["images_per_s"]) for p, _ in PEER_COLUMNS),
-            f"{vs(j, best)} ({dict(PEER_COLUMNS).get(best, 'PyTorch eager')})", vs(b, "openvino"), share]) + " |")
-    return lines
-
-
-def bench_notes(results: Path) -> str:
-    """The sentences under Table I that quote its numbers (and the bf16 agreement)."""
-    files, rows = _bench_rows(results)
-    out = []
-    big = [r for r in rows if r["depth"] == max(x["depth"] for x in rows) and r["resolution"] == max(
-        x["resolution"] for x in rows)]
-    if big:
-        r = big[0]
-        dense = r.get("torch", {}).get("estimated_peak_gb")
-        out.append(f"ViT-{r['depth']} at {r['resolution']}x{r['resolution']} peaks at {r['vitjax']['peak_rss_mb']:,.0f} "
-                   "MB thanks to the query-chunked attention" + (f" (dense attention needs ~{dense} GB there)."
-                                                                 if dense else "."))
-    small = [r for r in rows if "matmul_gflops" in r["vitjax"] and "images_per_s" in r.get("torch", {})]
-    if small:
-        r = min(small, key=lambda x: (x["resolution"], x["depth"]))
-        ceiling = r["vitjax"]["matmul_gflops"] / r["gflop_per_frame"]
-        torch_ips = r["torch"]["images_per_s"]
-        out.append(f"At {r['resolution']} the f32 pipeline is matmul-bound: ViT-{r['depth']} + head is "
-                   f"{r['gflop_per_frame']:.2f} GFLOP, so even at the full 2048x2048 matmul rate "
-                   f"({r['vitjax']['matmul_gflops']:.0f} GFLOP/s in these rounds) it would reach {ceiling:.0f} im/s, "
-                   f"{ceiling / torch_ips:.1f}x PyTorch's {rate(torch_ips)}: a larger float32 speed-up at "
-                   f"{r['resolution']} would need LayerNorm, softmax, GELU and {r['patches']}-row matmuls to run as "
-                   "fast as one large square matmul.")
-    paired = [r for r in rows if "images_per_s" in r.get("vitjax-bf16", {}) and "ratio" in r["vitjax-bf16"]]
-    if paired:
-        speed = [r["vitjax-bf16"]["images_per_s"] / r["vitjax"]["images_per_s"] for r in paired]
-        vs_torch = [r["vitjax-bf16"]["ratio"] for r in paired]
-        at = " and ".join(map(str, sorted({r["resolution"] for r in paired})))
-        agree = load(results, "bf16_agreement.json")
-        shares = sorted((int(res), s["bfloat16"]["agreement_with_float32"]) for res, s in agree["results"].items())
-        (res0, share0), others = shares[0], [f"{100 * a:.2f}% at {res}" for res, a in shares[1:]]
-        out.append("bf16 (`--compute-dtype bfloat16`, bf16 matmul inputs with f32 accumulation) is "
-                   f"{span(min(speed), max(speed), '.1f')}x faster than f32 and "
-                   f"{span(min(vs_torch), max(vs_torch), '.1f')}x PyTorch at {at}, and predicts the same class as "
-                   f"f32 on {100 * share0:.2f}% of the bundled {agree['split']} patches at {res0}"
-                   + (f" ({', '.join(others)})" if others else "") + ". " + origin({"bf16_agreement.json": agree}))
-    return "\n".join(out)
-
-
 def train_steps(results: Path) -> str:
     rec = load(results, "train_steps.json")
     out = []
@@ -376,8 +195,35 @@ def sim_preset(results: Path) -> str:
             + ". " + origin({"sim_preset.json": rec}))
 
 
+def ssl(results: Path) -> str:
+    """The self-supervised backbone against a random one (train.ssl_compare), with what pretrained it."""
+    rec = load(results, "ssl_vs_random.json")
+    pre, st = rec.get("pretraining") or {}, rec["settings"]
+    lines = []
+    if pre:
+        p = pre["settings"]
+        last = pre["epochs"][-1]
+        lines.append(f"Pretrained with `train.pretrain --preset cpu` ({p['blocks']} blocks, {p['global_size']} px "
+                     f"global and {p['local_crops_number']} x {p['local_size']} px local crops, out_dim "
+                     f"{p['out_dim']}, batch {p['batch_size']}, lr {p['lr']:g} for a batch of 256, teacher momentum "
+                     f"{p['momentum_teacher']:g}) for {len(pre['epochs'])} epochs of {p['epoch_size']} frames on "
+                     f"`{p['frames']}`" + (f" ({pre['seconds'] / 60:.0f} minutes)" if pre.get("seconds") else "")
+                     + f"; DINO loss {pre['epochs'][0]['loss']:.2f} after the first epoch, {last['loss']:.2f} after "
+                     f"the last (a uniform prediction scores ln {p['out_dim']} = {math.log(p['out_dim']):.2f}).")
+    lines.append(f"Both backbones {st['blocks']} blocks; head phase only, the same budget ({st['epochs_head']} epochs "
+                 f"of {st['epoch_size']} images at {st['resolution']}, seed {st['seed']}); k-NN: the train split's "
+                 f"labelled patches vote for each test patch (k {st['k']}, temperature {st['temperature']:g}). Test "
+                 "split, mIoU / mAcc:")
+    lines += ["", "| backbone | head trained, frozen backbone | k-NN on frozen features |", "|---|---|---|"]
+    for name, label in (("random", "random (DINO's initialisation)"), ("ssl", "DINO on unlabelled frames")):
+        r = rec[name]
+        lines.append(f"| {label} | {r['head']['miou']:.3f} / {r['head']['macc']:.3f} | "
+                     f"{r['knn']['miou']:.3f} / {r['knn']['macc']:.3f} |")
+    return "\n".join(lines + ["", origin({"ssl_vs_random.json": rec})])
+
+
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
-          "train-steps": train_steps}
+          "train-steps": train_steps, "ssl": ssl}
 
 
 def wrap(block: str) -> str:
