@@ -4,11 +4,12 @@
     python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
     python -m nav.bench --peers --bf16 --reps 7 --resolutions 240 480 --json results/bench.json  # + deployment peers
-    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 5 --json results/bench_cnn.json  # Table I's CNNs
+    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 5 --resolutions 240 480 --json results/table_i.json
+    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 2 --resolutions 960 --json results/table_i_960.json
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
 count, random weights of the same network: a ViT cut or, with --cnns, a ResNet-50 cut (nav/bench_models.py),
-+ the MLP head), so peak RSS is the pipeline's own. Timed: the whole
+with the MLP head), so peak RSS is the pipeline's own. Timed: the whole
 per-frame pipeline from a raw 480x640 uint8 camera frame to (v, omega):
 - vitjax: `vitjax.nav.step` (resize, normalise, ViT, head, argmax, controller in one compiled call);
 - PyTorch: cv2.resize + numpy normalise + the reference network forward (convert/torch_reference.py, DINO's
@@ -46,7 +47,7 @@ from vitjax import backbones, controller, param_tree, preprocess, resnet
 from vitjax.classes import CLASS_NAMES
 from vitjax.cli_exit import EXIT_REFUSED
 from vitjax.output_path import check_writable
-from vitjax.resolution import resolution_error
+from vitjax.resolution import PATCH, resolution_error
 
 ROOT = Path(__file__).resolve().parents[1]
 # Every pipeline runs the project's controller: the deployed lane controller (the PyTorch side re-does it in numpy).
@@ -139,7 +140,7 @@ def pipeline_torch(model, r: int):
     backbone, head = bench_models.torch_network(model)
     mean, std = preprocess.IMAGENET_MEAN, preprocess.IMAGENET_STD
     frame = _frame()
-    g = r // 8
+    g = r // PATCH
     control = numpy_controller(g, g)
 
     def run():

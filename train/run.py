@@ -9,8 +9,8 @@
 cnn24 or cnn32; default vit), or a run directory (its exported model: backbone and head). A CNN backbone's
 BatchNorm keeps its running statistics in both phases (train/steps.py says why); a random CNN's are first
 measured on the first training frames (calibrate_statistics). --phase both (default) trains the head, then
-finetunes everything starting from the best head checkpoint; --phase head / finetune run one. Every epoch is validated (mAcc / mIoU / F1 over pooled patches);
-orbax keeps the latest and the best checkpoint per phase. --resume continues a killed run exactly: an epoch's
+finetunes everything starting from the best head checkpoint; --phase head / finetune run one. Every epoch is
+validated (mAcc / mIoU / F1 over pooled patches); orbax keeps the latest and the best checkpoint per phase. --resume continues a killed run exactly: an epoch's
 data and augmentations depend only on (seed, phase, epoch), so a resumed run ends with the same metrics as an
 uninterrupted one. Outputs in --out: config.json, metrics.jsonl, curves.png, checkpoints/, model/ (best model of
 the last phase, for `vitjax.load`), test_metrics.json, predictions.png. Bad input: one line on stderr, exit 2.
@@ -142,11 +142,12 @@ def check_same_run(path, saved: dict, model: dict) -> None:
     for part in (*backbones.RECORD_KEYS.values(), "head"):
         if part not in now and part not in saved:
             continue
-        for key in sorted(set(now.get(part) or {}) | set(saved.get(part) or {})):
-            if (now.get(part) or {}).get(key) != (saved.get(part) or {}).get(key):
+        given, made = now.get(part) or {}, saved.get(part) or {}
+        for key in sorted(set(given) | set(made)):
+            if given.get(key) != made.get(key):
                 raise run_config.ConfigError(
-                    f"{path}: the settings give model.{part}.{key} = {(now.get(part) or {}).get(key)!r}, but the "
-                    f"run was made with {(saved.get(part) or {}).get(key)!r} (field {named.get(f'{part}.{key}', 'init')!r} edited?)")
+                    f"{path}: the settings give model.{part}.{key} = {given.get(key)!r}, but the run was made "
+                    f"with {made.get(key)!r} (field {named.get(f'{part}.{key}', 'init')!r} edited?)")
     if now["init"] != saved["init"]:
         raise run_config.ConfigError(f"{path}: the settings give model.init = {now['init']!r}, but the run was "
                                      f"made with {saved['init']!r} (field 'init' edited?)")
@@ -313,9 +314,9 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
     data = {s: voc_dataset.load_split(cfg.data, s, len(class_names)) for s in ("train", "val", "test")}
     check_labelled(data, cfg.resolution, f"--data {cfg.data}")
     params, model_cfg, source = initial_params(cfg, len(class_names), warn=not resumed)
+    check_resolution(cfg.resolution, "--resolution", backbones.granularity(model_cfg.backbone), run_config.ConfigError)
     if cfg.init == "random" and backbones.STATS in params:  # deterministic: a resumed run computes the same
         params = calibrate_statistics(params, model_cfg, data["train"], cfg.resolution)
-    check_resolution(cfg.resolution, "--resolution", backbones.granularity(model_cfg.backbone), run_config.ConfigError)
     info = {"model": {**backbones.to_record(model_cfg.backbone), "head": dataclasses.asdict(model_cfg.head),
                       "class_names": class_names, "init": source, "settings": run_config.trained_with(cfg)},
             "versions": {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}}

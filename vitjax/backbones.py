@@ -15,7 +15,6 @@ gradient, so BatchNorm always normalises with the statistics the backbone came w
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
@@ -58,17 +57,17 @@ def arch_in(directory) -> str | None:
     """The --arch a backbone or run directory holds, read off its record; None when there is no readable record
     (loading it later says what is wrong)."""
     directory = Path(directory)
-    for record_file, key in (("meta.json", "family"), ("model/model.json", None), ("model.json", None)):
+    for fmt, where in ((store.BACKBONE, directory), (store.SEGMENTER, directory / "model"),
+                       (store.SEGMENTER, directory)):
         try:
-            record = json.loads((directory / record_file).read_text())
-        except (OSError, ValueError):
+            record = store.read_record(where, fmt)
+            if fmt is store.BACKBONE:  # a converted backbone: "family" (absent before the CNNs: a ViT)
+                return resnet.ResNetConfig(**record["config"]).arch if record.get("family") == "resnet" else "vit"
+            return arch(from_record(record))
+        except store.CheckpointFormatError:
             continue
-        if not isinstance(record, dict):
+        except (KeyError, TypeError, ValueError):
             return None
-        if key is not None:  # a backbone directory
-            cfg = record.get("config")
-            return cfg.get("arch") if record.get("family") == "resnet" and isinstance(cfg, dict) else "vit"
-        return (record.get("resnet") or {}).get("arch") if isinstance(record.get("resnet"), dict) else "vit"
     return None
 
 

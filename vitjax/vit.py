@@ -163,8 +163,10 @@ class Block(nn.Module):
     def __call__(self, x, keep_attention: str | None = None):
         c, ex = self.config, self.execution
 
-        def branch(y):
-            return drop_path_lib.drop_path(y, self.drop_path, self.make_rng(drop_path_lib.RNG)) if self.drop_path else y
+        def branch(y):  # no rng is asked for when the rate is 0 (inference, the teacher)
+            if not self.drop_path:
+                return y
+            return drop_path_lib.drop_path(y, self.drop_path, self.make_rng(drop_path_lib.RNG))
 
         x = x + branch(Attention(c, ex, name="attn")(LayerNorm(c.ln_eps, name="norm1")(x), keep_attention))
         x = x + branch(Mlp(c, ex, name="mlp")(LayerNorm(c.ln_eps, name="norm2")(x)))
