@@ -97,3 +97,17 @@ def test_sizes_are_checked():
     assert mc.check_sizes(mc.MultiCropConfig(), 8) is None
     assert "local_size 90" in mc.check_sizes(mc.MultiCropConfig(local_size=90), 8)
     assert "global_crops_scale" in mc.check_sizes(mc.MultiCropConfig(global_crops_scale=(0.5, 0.2)), 8)
+
+
+def test_zero_strengths_leave_their_operations_out():
+    # hue 0 must not round-trip through 8-bit HSV (lossy), and no strength at all is the identity
+    img = _image(6, 16, 16)
+    for k in range(20):
+        np.testing.assert_array_equal(mc.color_jitter(img, np.random.default_rng(k), (0.0, 0.0, 0.0, 0.0)), img)
+    assert not np.array_equal(mc.adjust_hue(img, 0.0), img)  # why the skip matters: HSV loses values
+    bright_only = {tuple(mc.color_jitter(img, np.random.default_rng(k), (0.4, 0.0, 0.0, 0.0))[0, 0]) for k in range(20)}
+    assert len(bright_only) > 5
+    cfg = dataclasses.replace(OFF, p_jitter=1.0, jitter=(0.0, 0.0, 0.0, 0.0))
+    g, loc = mc.multicrop(img, mc.sample_rng(0, 0, 0), cfg)
+    g0, loc0 = mc.multicrop(img, mc.sample_rng(0, 0, 0), OFF)
+    np.testing.assert_array_equal(g, g0)

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from train import pretrain, synthetic_voc
+from train import multicrop, pretrain, pretrain_config, synthetic_voc
 from vitjax import dino_model, vit
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,3 +145,19 @@ def test_an_existing_run_needs_resume(uninterrupted, capsys):
     assert "do not pass --epochs" in _refused(capsys, ["--out", str(out), "--resume", "--epochs", "3"])
     assert "has only 1 blocks" in _refused(capsys, ["--frames", str(FRAMES), "--out", str(out.parent / "deeper"),
                                                     "--init", str(out / "backbone"), "--blocks", "2"])
+
+
+def test_colour_flags_reach_the_crops_and_are_checked(capsys, tmp_path):
+    args = pretrain_config.parser(pretrain.__doc__).parse_args(
+        ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu", "--out", str(tmp_path / "r"), "--hue", "0",
+         "--p-grayscale", "0", "--p-solarize", "0.5", "--saturation", "0.3", "--p-jitter", "0.7"])
+    crops = pretrain.multicrop_config(pretrain_config.resolve(args))
+    assert (crops.jitter, crops.p_grayscale, crops.p_solarize, crops.p_jitter) == ((0.4, 0.4, 0.3, 0.0), 0.0, 0.5, 0.7)
+    default = pretrain.multicrop_config(pretrain_config.PretrainConfig(frames="x", init="random"))
+    assert default == multicrop.MultiCropConfig()  # DINO's own augmentation unless told otherwise
+    base = ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu"]
+    assert "--hue must be in [0, 0.5], got 0.7" in _refused(capsys, [*base, "--out", str(tmp_path / "h"), "--hue", "0.7"])
+    assert "--p-grayscale must be in [0, 1], got 1.5" in _refused(capsys, [*base, "--out", str(tmp_path / "g"),
+                                                                         "--p-grayscale", "1.5"])
+    assert "--brightness must be >= 0, got -0.1" in _refused(capsys, [*base, "--out", str(tmp_path / "b"),
+                                                                      "--brightness", "-0.1"])

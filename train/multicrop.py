@@ -92,13 +92,15 @@ def gaussian_blur(image, sigma: float) -> np.ndarray:
 
 
 def color_jitter(image, rng: np.random.Generator, strengths) -> np.ndarray:
-    """torchvision ColorJitter: the four factors drawn, then applied in a random order."""
+    """torchvision ColorJitter: the four factors drawn, then applied in a random order; a strength of 0 leaves its
+    operation out (torchvision's None), so e.g. hue 0 never round-trips the image through 8-bit HSV."""
     b, c, s, h = strengths
     factors = (rng.uniform(max(0, 1 - b), 1 + b), rng.uniform(max(0, 1 - c), 1 + c),
                rng.uniform(max(0, 1 - s), 1 + s), rng.uniform(-h, h))
     ops = (adjust_brightness, adjust_contrast, adjust_saturation, adjust_hue)
     for k in rng.permutation(4):
-        image = ops[k](image, factors[k])
+        if strengths[k]:
+            image = ops[k](image, factors[k])
     return image
 
 

@@ -57,7 +57,9 @@ def multicrop_config(cfg) -> multicrop.MultiCropConfig:
     return multicrop.MultiCropConfig(global_size=cfg.global_size, local_size=cfg.local_size,
                                      local_crops_number=cfg.local_crops_number,
                                      global_crops_scale=tuple(cfg.global_crops_scale),
-                                     local_crops_scale=tuple(cfg.local_crops_scale))
+                                     local_crops_scale=tuple(cfg.local_crops_scale), p_jitter=cfg.p_jitter,
+                                     jitter=(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue),
+                                     p_grayscale=cfg.p_grayscale, p_solarize=cfg.p_solarize)
 
 
 def initial_backbone(cfg) -> tuple[dict | None, vit.ViTConfig, str]:

@@ -54,6 +54,15 @@ class PretrainConfig:
     local_crops_number: int = _s(8, help="local crops per image")
     global_crops_scale: tuple[float, float] = _s((0.4, 1.0), help="global crops' area range")
     local_crops_scale: tuple[float, float] = _s((0.05, 0.4), help="local crops' area range")
+    # colour augmentation (DataAugmentationDINO's fixed values): a domain whose classes are colours (yellow and
+    # white lane markings) may want less colour invariance than ImageNet
+    p_jitter: float = _s(0.8, help="probability of colour jitter per view")
+    brightness: float = _s(0.4, help="colour jitter brightness strength")
+    contrast: float = _s(0.4, help="colour jitter contrast strength")
+    saturation: float = _s(0.2, help="colour jitter saturation strength")
+    hue: float = _s(0.1, help="colour jitter hue strength (turns, <= 0.5)")
+    p_grayscale: float = _s(0.2, help="probability of grayscale per view")
+    p_solarize: float = _s(0.2, help="probability of solarisation of the second global view")
     # run
     epoch_size: int = _s(0, help="frames per epoch, drawn without replacement (0: all)")
     video_every: int = _s(10, help="keep every N-th frame of a video", resumable=True)
@@ -128,6 +137,14 @@ def check(cfg: PretrainConfig) -> None:
     if cfg.warmup_epochs > cfg.epochs or cfg.warmup_teacher_temp_epochs > cfg.epochs:
         raise ConfigError(f"the warm-ups ({cfg.warmup_epochs}, {cfg.warmup_teacher_temp_epochs} epochs) must fit in "
                           f"--epochs {cfg.epochs}")
+    for name in ("p_jitter", "p_grayscale", "p_solarize"):
+        if not 0 <= getattr(cfg, name) <= 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
+    for name in ("brightness", "contrast", "saturation"):
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"--{name} must be >= 0, got {getattr(cfg, name)}")
+    if not 0 <= cfg.hue <= 0.5:
+        raise ConfigError(f"--hue must be in [0, 0.5], got {cfg.hue}")
     if not 0 <= cfg.drop_path_rate < 1:
         raise ConfigError(f"--drop-path-rate must be in [0, 1), got {cfg.drop_path_rate}")
     if cfg.blocks is not None and not 1 <= cfg.blocks <= 12:
