@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import jax
 import numpy as np
 import pytest
@@ -161,3 +162,33 @@ def test_colour_flags_reach_the_crops_and_are_checked(capsys, tmp_path):
                                                                          "--p-grayscale", "1.5"])
     assert "--brightness must be >= 0, got -0.1" in _refused(capsys, [*base, "--out", str(tmp_path / "b"),
                                                                       "--brightness", "-0.1"])
+
+
+def test_simulator_frames_on_the_fly_are_rendered_once(cli, tmp_path):
+    out = tmp_path / "sim"
+    tiny = [a if a != "8" else "4" for a in TINY]  # --epoch-size 4: the 4 rendered frames
+    proc = cli("train.pretrain", "--frames", "sim:4", "--out", out, *tiny)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    frames = sorted(p.name for p in (out / "sim_frames").iterdir())
+    assert frames == ["vitjax_loop_0000.jpg", "vitjax_loop_0002.jpg", "vitjax_obstacles_0001.jpg",
+                      "vitjax_obstacles_0003.jpg"]
+    image = cv2.imread(str(out / "sim_frames" / frames[0]))
+    assert image.shape == (480, 640, 3) and image.std() > 10  # a rendered camera frame, not a blank
+    assert json.loads((out / "config.json").read_text())["frames"] == "sim:4"
+    assert vit.load(out / "backbone")[1].depth == 1
+    stamp = (out / "sim_frames" / frames[0]).stat().st_mtime_ns
+    proc = cli("train.pretrain", "--out", out, "--resume")  # finished: reuses the frames, renders nothing
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (out / "sim_frames" / frames[0]).stat().st_mtime_ns == stamp
+    (out / "sim_frames" / frames[0]).unlink()
+    proc = cli("train.pretrain", "--out", out, "--resume")
+    assert proc.returncode == 2 and "holds 3 frames, not the 4 of --frames sim:4" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("spec", ["sim:0", "sim:x", "sim:"])
+def test_a_bad_simulator_source_is_refused(spec, capsys, tmp_path):
+    out = tmp_path / "r"
+    assert "the simulator source is sim or sim:N" in _refused(capsys, ["--frames", spec, "--out", str(out),
+                                                                       "--init", "random", "--preset", "cpu"])
+    assert not (out / "sim_frames").exists()

@@ -1,12 +1,14 @@
 """Self-supervised DINO pretraining of the ViT-S/8 backbone on unlabelled frames (main_dino.py's recipe, in JAX).
 
     python -m train.pretrain --frames data/duckietown_sim/train/JPEGImages --init random --preset cpu --out runs/dino_cpu
+    python -m train.pretrain --frames sim:600 --init random --preset cpu --out runs/dino_sim        # the simulator
     python -m train.pretrain --frames logs/ --init runs/dino_vits8_3 --out runs/dino_logs     # DINO's own settings
     python -m train.pretrain --out runs/dino_cpu --resume
     python -m train.run --data data/duckietown_sim --init runs/dino_cpu/backbone --preset cpu --out runs/ssl
 
---frames: a folder of images and/or videos, or a video file (train/frame_source.py); simulator frames come from
-`python -m train.make_dataset sim --out DIR` (DIR/train/JPEGImages; no labels are read). --init: `random` or a
+--frames: a folder of images and/or videos, or a video file (train/frame_source.py), or `sim:N`: N unlabelled
+simulator rollout frames with domain randomisation, rendered once into --out (train/sim_frames.py); frames rendered
+by `python -m train.make_dataset sim --out DIR` work too (DIR/train/JPEGImages; no labels are read). --init: `random` or a
 backbone directory (e.g. DINO's weights through convert.dino_to_flax, to continue from them). Every setting of
 main_dino.py is a flag with its default (train/pretrain_config.py); --preset cpu fits a laptop. One jitted step
 (train/dino_step.py) updates student, teacher and centre; the batch is sharded over all devices; --bf16 runs the
@@ -36,7 +38,9 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from train import checkpoints, dino_schedules, dino_step, frame_source, multicrop, plots, pretrain_config, run_lock
+from sim.client import SimError
+from train import (checkpoints, dino_schedules, dino_step, frame_source, multicrop, plots, pretrain_config, run_lock,
+                   sim_frames)
 from train import loader as loader_lib
 from train import run_metrics
 from train.checkpoints import LatestCheckpoint
@@ -49,7 +53,7 @@ from vitjax.execution import Execution
 
 PHASE = "dino"  # metrics.jsonl's phase of every record
 REFUSED = (pretrain_config.ConfigError, frame_source.FrameSourceError, store.CheckpointFormatError,
-           run_metrics.MetricsError, run_lock.RunInUse, OutputRefused)
+           run_metrics.MetricsError, run_lock.RunInUse, OutputRefused, SimError)
 CURVES = ("loss", "teacher_temp", "momentum", "lr", "weight_decay")
 
 
@@ -208,7 +212,7 @@ def _ours_or_empty(resume: bool):
     def owner(path: Path) -> str | None:
         if not path.is_dir():
             return "is a file, not a run directory"
-        names = {p.name for p in path.iterdir()} - {run_lock.LOCK_NAME}
+        names = {p.name for p in path.iterdir()} - {run_lock.LOCK_NAME, sim_frames.FOLDER}  # frames: ours
         if not names:
             return None
         if (path / "config.json").is_file():
@@ -225,11 +229,14 @@ def main(argv=None) -> int:
     try:
         if args.resume and not (out / "config.json").is_file():
             raise pretrain_config.ConfigError(f"--resume: {out / 'config.json'} does not exist (nothing to resume)")
-        inputs = [("--frames", args.frames)] if args.frames else []
+        inputs = [("--frames", args.frames)] if args.frames and sim_frames.frame_count(args.frames) is None else []
         check_output(out, overwrite=True, owner=_ours_or_empty(args.resume), inputs=inputs, flag="--out")
         with run_lock.hold(out, create=not args.resume):
             cfg = pretrain_config.resolve(args)
-            frames = frame_source.read_frames(cfg.frames, cfg.video_every)
+            source = cfg.frames
+            if sim_frames.frame_count(source) is not None:  # --frames sim:N: rendered once into --out
+                source = sim_frames.ensure(source, out, cfg.seed)
+            frames = frame_source.read_frames(source, cfg.video_every)
             result = run(cfg, out, frames, args.resume, args.kill_at_step)
     except REFUSED as e:
         print(f"train.pretrain: error: {e}", file=sys.stderr)
