@@ -13,6 +13,7 @@ the README is left as written. Blocks and their sources:
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
     ssl          results/ssl_vs_random.json  python -m train.ssl_compare --ssl RUN/backbone ... --json
+    bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -152,9 +153,17 @@ def closed_loop(results: Path) -> str:
     return "\n".join(lines + ["", origin(records)])
 
 
+def _range(p: dict, key: str) -> str:
+    """'1.42x (1.38-1.47)' for a paired ratio with its min-max over rounds, '1.42x' without."""
+    if f"{key}_min" in p:
+        return f"{p[key]:.2f}x ({span(p[key + '_min'], p[key + '_max'], '.2f')})"
+    return f"{p[key]:.2f}x"
+
+
 def train_steps(results: Path) -> str:
     rec = load(results, "train_steps.json")
     out = []
+    rounds = f" over {rec['rounds']} rounds" if rec.get("rounds") else ""
     for row in rec["rows"]:
         ph = row["phases"]
         parts = []
@@ -164,16 +173,19 @@ def train_steps(results: Path) -> str:
             p = ph[phase]
             text = f"{name} {p['vitjax_patches_per_s']:,.0f}"
             if "torch_patches_per_s" in p:
-                text += f" vs {p['torch_patches_per_s']:,.0f} patches/s ({p['ratio']:.2f}x"
+                text += f" vs {p['torch_patches_per_s']:,.0f} patches/s ({_range(p, 'ratio')}"
             else:
                 text += " patches/s ("
             if phase == "finetune":
                 text += f"{'; ' if 'ratio' in p else ''}{row['patches'] / p['vitjax_patches_per_s']:.1f} s per step"
+            if "vitjax_bf16_patches_per_s" in p:
+                text += (f"; bf16 {p['vitjax_bf16_patches_per_s']:,.0f} patches/s, {_range(p, 'bf16_over_f32')} "
+                         "float32's speed")
             parts.append(text + ")")
         out.append(f"Training steps at {row['resolution']}, {rec['blocks']} blocks, batch {rec['batch_size']} "
                    "(`train.bench_steps --torch`, same process and threads; PyTorch = reference ViT + head, Adam / "
-                   f"AdamW): {', '.join(parts)}.")
-    return " ".join(out) + " " + origin({"train_steps.json": rec})
+                   f"AdamW; ratios > 1: vitjax faster, paired{rounds}): {', '.join(parts)}.")
+    return (" ".join(out) + f" Measured on a {describe(rec['machine'])}. " + origin({"train_steps.json": rec}))
 
 
 def sim_preset(results: Path) -> str:
@@ -195,6 +207,16 @@ def sim_preset(results: Path) -> str:
             + ". " + origin({"sim_preset.json": rec}))
 
 
+# DataAugmentationDINO's colour settings; a run that changed them says which
+DINO_COLOUR = {"p_jitter": 0.8, "brightness": 0.4, "contrast": 0.4, "saturation": 0.2, "hue": 0.1, "p_grayscale": 0.2,
+               "p_solarize": 0.2}
+
+
+def _colour(settings: dict) -> str:
+    changed = [f"{k.replace('_', ' ')} {settings[k]:g}" for k, v in DINO_COLOUR.items() if settings.get(k, v) != v]
+    return f"; colour augmentation changed from DINO's: {', '.join(changed)}" if changed else ""
+
+
 def ssl(results: Path) -> str:
     """The self-supervised backbone against a random one (train.ssl_compare), with what pretrained it."""
     rec = load(results, "ssl_vs_random.json")
@@ -206,7 +228,7 @@ def ssl(results: Path) -> str:
         lines.append(f"Pretrained with `train.pretrain --preset cpu` ({p['blocks']} blocks, {p['global_size']} px "
                      f"global and {p['local_crops_number']} x {p['local_size']} px local crops, out_dim "
                      f"{p['out_dim']}, batch {p['batch_size']}, lr {p['lr']:g} for a batch of 256, teacher momentum "
-                     f"{p['momentum_teacher']:g}) for {len(pre['epochs'])} epochs of {p['epoch_size']} frames on "
+                     f"{p['momentum_teacher']:g}{_colour(p)}) for {len(pre['epochs'])} epochs of {p['epoch_size']} frames on "
                      f"`{p['frames']}`" + (f" ({pre['seconds'] / 60:.0f} minutes)" if pre.get("seconds") else "")
                      + f"; DINO loss {pre['epochs'][0]['loss']:.2f} after the first epoch, {last['loss']:.2f} after "
                      f"the last (a uniform prediction scores ln {p['out_dim']} = {math.log(p['out_dim']):.2f}).")
@@ -222,8 +244,31 @@ def ssl(results: Path) -> str:
     return "\n".join(lines + ["", origin({"ssl_vs_random.json": rec})])
 
 
+def bf16_training(results: Path) -> str:
+    """The same CPU-preset train.run in float32 and with bf16 matmul inputs (train.dtype_compare)."""
+    rec = load(results, "bf16_training.json")
+    st, ratio = rec["settings"], rec["bf16_over_f32"]
+    lines = [f"The CPU preset (`train.dtype_compare`: {st['blocks']} blocks at {st['resolution']}, "
+             f"{st['epochs_head']} head and {st['epochs_finetune']} finetune epochs of {st['epoch_size']} images, "
+             f"init {st['init']}, seed {st['seed']}) trained twice, in float32 and with bf16 matmul inputs (float32 "
+             f"master weights), on a {describe(rec['machine'])}. Per epoch, train loss and validation mIoU; then the "
+             "test scores at the best validation epoch and the median step times:", "",
+             "| epoch | float32 train loss | bf16 train loss | float32 val mIoU | bf16 val mIoU |", "|---|---|---|---|---|"]
+    for a, b in zip(rec["float32"]["curve"], rec["bfloat16"]["curve"]):
+        lines.append(f"| {a['phase']} {a['epoch']} | {a['train_loss']:.4f} | {b['train_loss']:.4f} | "
+                     f"{a['val_miou']:.3f} | {b['val_miou']:.3f} |")
+    f32, bf16 = rec["float32"], rec["bfloat16"]
+    steps = "; ".join(f"{phase} step {f32['training'][phase + '_step_s'] * 1e3:.0f} ms float32, "
+                      f"{bf16['training'][phase + '_step_s'] * 1e3:.0f} ms bf16 ({ratio[phase + '_step_time']:.2f}x)"
+                      for phase in ("head", "finetune") if phase + "_step_time" in ratio)
+    lines += ["", f"Test mIoU / mAcc: float32 {f32['test']['miou']:.3f} / {f32['test']['macc']:.3f}, bf16 "
+              f"{bf16['test']['miou']:.3f} / {bf16['test']['macc']:.3f}. {steps}. "
+              + origin({"bf16_training.json": rec})]
+    return "\n".join(lines)
+
+
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
-          "train-steps": train_steps, "ssl": ssl}
+          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training}
 
 
 def wrap(block: str) -> str:

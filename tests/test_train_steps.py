@@ -218,16 +218,25 @@ def test_two_fake_devices_give_the_same_loss_as_one():
 def test_bench_steps_tiny_with_torch(capsys, tmp_path):
     from train import bench_steps
 
-    argv = ["--resolution", "32", "--blocks", "1", "--steps", "1", "--torch", "--bf16", "--json", str(tmp_path / "s.json")]
+    argv = ["--resolution", "32", "--blocks", "1", "--steps", "1", "--rounds", "3", "--torch", "--bf16", "--json",
+            str(tmp_path / "s.json")]
     assert bench_steps.main(argv) == 0
     out = capsys.readouterr().out
     assert "32x32: head step" in out and out.count("patches/s, ratio") == 2
     report = json.loads((tmp_path / "s.json").read_text())
     assert report["command"] == "python -m train.bench_steps " + " ".join(argv) and report["machine"]["cpus"] > 0
     (row,) = report["rows"]
-    assert row["resolution"] == 32 and row["patches"] == 16
+    assert row["resolution"] == 32 and row["patches"] == 16 and report["rounds"] == 3
     for p in row["phases"].values():
-        assert p["vitjax_patches_per_s"] == pytest.approx(16 / p["vitjax_s"])
-        assert p["ratio"] == pytest.approx(p["torch_s"] / p["vitjax_s"])
-        assert p["vitjax_bf16_patches_per_s"] == pytest.approx(16 / p["vitjax_bf16_s"])
+        for key in ("vitjax", "vitjax_bf16", "torch"):
+            assert len(p[f"{key}_round_s"]) == 3 and p[f"{key}_s"] == np.median(p[f"{key}_round_s"])
+            assert p[f"{key}_patches_per_s"] == pytest.approx(16 / p[f"{key}_s"])
+        per_round = np.array(p["torch_round_s"]) / np.array(p["vitjax_round_s"])  # paired by round
+        assert (p["ratio"], p["ratio_min"], p["ratio_max"]) == pytest.approx(
+            (np.median(per_round), per_round.min(), per_round.max()))
+        per_round = np.array(p["vitjax_round_s"]) / np.array(p["vitjax_bf16_round_s"])
+        assert p["bf16_over_f32"] == pytest.approx(np.median(per_round))
+        assert p["bf16_ratio_min"] <= p["bf16_ratio"] <= p["bf16_ratio_max"]
     assert out.count("bf16 step") == 2
+    assert bench_steps.main(["--resolution", "32", "--rounds", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "bench_steps: error: --rounds must be >= 1, got 0"
