@@ -4,7 +4,9 @@
     python -m nav.profile_step --depths 1 --resolutions 480 --bf16 --attention-chunk 128     # one setting
 
 For each ViT depth and resolution R (N = (R/8)^2 + 1 tokens), every part of the per-frame pipeline is compiled
-and timed on its own with the shapes it has inside `nav.step` (the median of --reps calls after a warm-up):
+and timed on its own with the shapes it has inside `nav.step`: in each of --rounds rounds every piece (and the whole
+step, and the square matmul) runs --reps times back to back, and a piece's time is the median over rounds of its
+per-round medians, so the parts and the whole are measured in the same moments of the machine:
   patch_embed   the (N-1, 192) x (192, 384) patch projection matmul
   dense         per block: qkv (N, 384) x (384, 1152), proj (384, 384), fc1 (384, 1536), fc2 (1536, 384)
   head          the MLP head's matmuls over the N-1 patch tokens
@@ -42,17 +44,21 @@ MATMUL_PARTS = ("patch_embed", "dense", "head", "attention_mm")
 SQUARE = 2048  # the reference matmul's size, as nav.bench's rounds use
 
 
-def seconds(fn, args, reps: int) -> float:
-    """Median seconds of jitted fn(*args) over reps calls, after one compiling call."""
+def timer(fn, args):
+    """A function reps -> median seconds of jitted fn(*args) over reps calls; compiled (called once) here."""
     import jax
 
     jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+
+    def run(reps: int) -> float:
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    return run
 
 
 def attention_matmuls(q, k, v, chunk, dtype):
@@ -71,7 +77,7 @@ def attention_matmuls(q, k, v, chunk, dtype):
     return jax.lax.map(block, attention._to_blocks(q, n_blocks, size))
 
 
-def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int) -> dict:
+def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int, rounds: int) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -83,36 +89,45 @@ def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int) -> dict:
     mm = jax.jit(lambda x, w: matmul.einsum("nk,kd->nd", x, w, dtype=compute_dtype))
     widths = bench_models.head_config(depth).widths
     x, x_mlp = rnd(n, d), rnd(n, m)
-    times = {
-        "patch_embed": seconds(mm, (rnd(n - 1, 3 * cfg.patch_size**2), cast(rnd(3 * cfg.patch_size**2, d))), reps),
-        "dense": depth * (seconds(mm, (x, cast(rnd(d, 3 * d))), reps) + seconds(mm, (x, cast(rnd(d, d))), reps)
-                          + seconds(mm, (x, cast(rnd(d, m))), reps) + seconds(mm, (x_mlp, cast(rnd(m, d))), reps)),
-        "head": sum(seconds(mm, (rnd(n - 1, a), cast(rnd(a, b))), reps) for a, b in zip(widths[:-1], widths[1:])),
-    }
     q, k, v = (rnd(1, cfg.num_heads, n, cfg.head_dim) * 0.1 for _ in range(3))
     whole_attention = jax.jit(lambda q, k, v: attention.multi_head_attention(
         q.transpose(0, 2, 1, 3), k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3), chunk=chunk, dtype=compute_dtype)[0])
-    times["attention_mm"] = depth * seconds(jax.jit(lambda q, k, v: attention_matmuls(q, k, v, chunk, compute_dtype)),
-                                            (q, k, v), reps)
-    times["softmax"] = max(depth * seconds(whole_attention, (q, k, v), reps) - times["attention_mm"], 0.0)
     ln = jax.jit(lambda x: (x - x.mean(-1, keepdims=True)) * jax.lax.rsqrt(x.var(-1, keepdims=True) + cfg.ln_eps))
-    times["layernorm"] = (2 * depth + 1) * seconds(ln, (x,), reps)
-    times["gelu"] = depth * seconds(jax.jit(lambda y: jax.nn.gelu(y, approximate=False)), (x_mlp,), reps)
+    square = jnp.ones((SQUARE, SQUARE), compute_dtype or jnp.float32)
     run, _, _, _, _ = bench.pipeline_vitjax(depth, r, compute_dtype)
     run = _with_chunk(run, depth, r, compute_dtype, chunk)
-    whole = seconds(lambda: run(), (), reps)
+    # (timer, calls per frame) of every measured piece; "attention" is the whole attention, split below
+    pieces = {
+        "patch_embed": [(timer(mm, (rnd(n - 1, 3 * cfg.patch_size**2), cast(rnd(3 * cfg.patch_size**2, d)))), 1)],
+        "dense": [(timer(mm, (a, cast(rnd(*w)))), depth) for a, w in ((x, (d, 3 * d)), (x, (d, d)), (x, (d, m)),
+                                                                      (x_mlp, (m, d)))],
+        "head": [(timer(mm, (rnd(n - 1, a), cast(rnd(a, b)))), 1) for a, b in zip(widths[:-1], widths[1:])],
+        "attention_mm": [(timer(jax.jit(lambda q, k, v: attention_matmuls(q, k, v, chunk, compute_dtype)),
+                                (q, k, v)), depth)],
+        "attention": [(timer(whole_attention, (q, k, v)), depth)],
+        "layernorm": [(timer(ln, (x,)), 2 * depth + 1)],
+        "gelu": [(timer(jax.jit(lambda y: jax.nn.gelu(y, approximate=False)), (x_mlp,)), depth)],
+        "step": [(timer(lambda: run(), ()), 1)],
+        "square": [(timer(jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32)), (square,)), 1)],
+    }
+    per_round = {name: [] for name in pieces}
+    for _ in range(rounds):  # every piece in every round: a slow moment of the machine hits all of them
+        for name, timed in pieces.items():
+            per_round[name].append(sum(t(reps) * calls for t, calls in timed))
+    med = {name: float(np.median(v)) for name, v in per_round.items()}
+    whole = med["step"]
+    times = {p: med[p] for p in ("patch_embed", "dense", "head", "attention_mm")}
+    times["softmax"] = max(med["attention"] - med["attention_mm"], 0.0)
+    times |= {p: med[p] for p in ("layernorm", "gelu")}
     parts_sum = sum(times.values())  # above `whole` when the parts' own call overheads dominate (tiny inputs)
     times["rest"] = max(whole - parts_sum, 0.0)
-    square = jnp.ones((SQUARE, SQUARE), compute_dtype or jnp.float32)
-    sq = jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32))
-    square_gflops = 2 * SQUARE**3 / seconds(sq, (square,), max(reps // 2, 2)) / 1e9
     flops = bench_models.model_flops(depth, r)
     mm_time = sum(times[p] for p in MATMUL_PARTS)
     return {"depth": depth, "resolution": r, "tokens": n, "compute_dtype": compute_dtype or "float32",
             "attention_chunk": chunk, "step_s": whole, "parts_s": times, "parts_sum_s": parts_sum,
-            "shares": {p: t / whole for p, t in times.items()}, "matmul_share": mm_time / whole,
-            "matmul_gflops": flops / mm_time / 1e9, "step_gflops": flops / whole / 1e9,
-            "square_matmul_gflops": square_gflops}
+            "round_s": per_round, "shares": {p: t / whole for p, t in times.items()},
+            "matmul_share": mm_time / whole, "matmul_gflops": flops / mm_time / 1e9, "step_gflops": flops / whole / 1e9,
+            "square_matmul_gflops": 2 * SQUARE**3 / med["square"] / 1e9}
 
 
 def _with_chunk(run, depth, r, compute_dtype, chunk):
@@ -136,11 +151,12 @@ def _with_chunk(run, depth, r, compute_dtype, chunk):
 
 def table(rows) -> str:
     head = f"{'model':<6} {'R':>4} {'dtype':>8} {'step ms':>8} " + " ".join(f"{p:>12}" for p in PARTS)
-    lines = [head + f" {'matmul':>7} {'mm GF/s':>8} {'sq GF/s':>8}"]
+    lines = [head + f" {'matmul':>7} {'mm GF/s':>8} {'sq GF/s':>8} {'parts/step':>10}"]
     for row in rows:
         lines.append(f"vit{row['depth']:<3} {row['resolution']:>4} {row['compute_dtype']:>8} {row['step_s'] * 1e3:>8.1f} "
                      + " ".join(f"{row['shares'][p]:>11.0%} " for p in PARTS)
-                     + f" {row['matmul_share']:>6.0%} {row['matmul_gflops']:>8.0f} {row['square_matmul_gflops']:>8.0f}")
+                     + f" {row['matmul_share']:>6.0%} {row['matmul_gflops']:>8.0f} {row['square_matmul_gflops']:>8.0f}"
+                     f" {row['parts_sum_s'] / row['step_s']:>10.0%}")
     return "\n".join(lines)
 
 
@@ -151,12 +167,13 @@ def main(argv=None) -> int:
     p.add_argument("--bf16", action="store_true", help="profile the bf16 pipeline instead of float32")
     p.add_argument("--attention-chunk", type=int, default=execution_lib.DEFAULT.attention_chunk,
                    help=f"query rows per attention block (default {execution_lib.DEFAULT.attention_chunk})")
-    p.add_argument("--reps", type=int, default=7)
+    p.add_argument("--reps", type=int, default=3, help="calls per piece per round (their median)")
+    p.add_argument("--rounds", type=int, default=5, help="rounds over all pieces (the median over rounds)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     errors = [resolution_error(r, "--resolutions") for r in args.resolutions]
     errors += [f"--depths: a ViT depth must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
-    errors += [f"--{n.replace('_', '-')} must be >= 1, got {getattr(args, n)}" for n in ("reps", "attention_chunk")
+    errors += [f"--{n.replace('_', '-')} must be >= 1, got {getattr(args, n)}" for n in ("reps", "rounds", "attention_chunk")
                if getattr(args, n) < 1]
     errors = [e for e in errors if e]
     if not errors and args.json:
@@ -168,11 +185,11 @@ def main(argv=None) -> int:
         print(f"profile_step: error: {errors[0]}", file=sys.stderr)
         return EXIT_REFUSED
     dtype = "bfloat16" if args.bf16 else None
-    rows = [profile_row(depth, r, dtype, args.attention_chunk, args.reps) for depth in args.depths
+    rows = [profile_row(depth, r, dtype, args.attention_chunk, args.reps, args.rounds) for depth in args.depths
             for r in args.resolutions]
     print(table(rows))
     if args.json:
-        run_record.write(args.json, {"reps": args.reps, "rows": rows}, "nav.profile_step", argv)
+        run_record.write(args.json, {"reps": args.reps, "rounds": args.rounds, "rows": rows}, "nav.profile_step", argv)
         print(f"wrote {args.json}")
     return 0
 

@@ -14,6 +14,7 @@ the README is left as written. Blocks and their sources:
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
     ssl          results/ssl_vs_random.json  python -m train.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
+    profile      results/profile_step.json   python -m nav.profile_step ... --json results/profile_step.json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -267,8 +268,34 @@ def bf16_training(results: Path) -> str:
     return "\n".join(lines)
 
 
+PROFILE_PARTS = (("patch_embed", "patch embedding"), ("dense", "qkv, proj, fc1, fc2"), ("head", "head"),
+                 ("attention_mm", "attention matmuls"), ("softmax", "softmax"), ("layernorm", "LayerNorm"),
+                 ("gelu", "GELU"), ("rest", "rest"))
+
+
+def profile(results: Path) -> str:
+    """Where one nav.step's time goes (nav.profile_step): each part's share, the matmuls' share and rate."""
+    rec = load(results, "profile_step.json")
+    rows = rec["rows"]
+    dtypes = sorted({r["compute_dtype"] for r in rows})
+    lines = [f"One `nav.step` ({', '.join(dtypes)}, attention blocks of {rows[0]['attention_chunk']} queries) timed "
+             f"whole and in parts (`nav.profile_step`, {rec['rounds']} rounds of {rec['reps']} calls of every part and "
+             f"of the whole; medians) on a "
+             f"{describe(rec['machine'])}; each part's share of the whole step:", "",
+             "| model | input | step ms | " + " | ".join(name for _, name in PROFILE_PARTS)
+             + " | all matmuls | matmul GFLOP/s | 2048x2048 matmul GFLOP/s | parts / step |",
+             "|---|---|---|" + "---|" * (len(PROFILE_PARTS) + 4)]
+    for r in rows:
+        label = f"ViT {r['depth']} block" + ("s" if r["depth"] > 1 else "")
+        lines.append(f"| {label} | {r['resolution']} | {r['step_s'] * 1e3:.0f} | "
+                     + " | ".join(f"{r['shares'][key]:.0%}" for key, _ in PROFILE_PARTS)
+                     + f" | {r['matmul_share']:.0%} | {r['matmul_gflops']:.0f} | {r['square_matmul_gflops']:.0f} | "
+                     f"{r['parts_sum_s'] / r['step_s']:.0%} |")
+    return "\n".join(lines + ["", origin({"profile_step.json": rec})])
+
+
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
-          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training}
+          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile}
 
 
 def wrap(block: str) -> str:

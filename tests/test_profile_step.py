@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from nav import profile_step
@@ -9,7 +10,7 @@ from vitjax import run_record
 
 
 def test_parts_shares_and_json(tmp_path, capsys):
-    argv = ["--depths", "1", "--resolutions", "32", "--reps", "2", "--attention-chunk", "8", "--json",
+    argv = ["--depths", "1", "--resolutions", "32", "--reps", "2", "--rounds", "3", "--attention-chunk", "8", "--json",
             str(tmp_path / "p.json")]
     assert profile_step.main(argv) == 0
     rec = json.loads((tmp_path / "p.json").read_text())
@@ -23,6 +24,8 @@ def test_parts_shares_and_json(tmp_path, capsys):
     mm = sum(row["parts_s"][p] for p in profile_step.MATMUL_PARTS)
     assert row["matmul_share"] == pytest.approx(mm / row["step_s"])
     assert row["square_matmul_gflops"] > 0 and row["compute_dtype"] == "float32"
+    assert all(len(v) == 3 for v in row["round_s"].values()) and row["step_s"] == np.median(row["round_s"]["step"])
+    assert row["parts_s"]["dense"] == np.median(row["round_s"]["dense"])
     assert "vit1" in capsys.readouterr().out
 
 
@@ -45,6 +48,7 @@ def test_attention_matmuls_are_the_attention_without_softmax():
     (["--resolutions", "30"], "--resolutions must be a positive multiple of 8, got 30"),
     (["--depths", "13"], "--depths: a ViT depth must be 1..12, got 13"),
     (["--reps", "0"], "--reps must be >= 1, got 0"),
+    (["--rounds", "0"], "--rounds must be >= 1, got 0"),
     (["--json", "/nonexistent/dir/p.json"], "--json /nonexistent/dir/p.json: no such directory"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys):
