@@ -260,9 +260,11 @@ def bf16_training(results: Path) -> str:
                      f"{a['val_miou']:.3f} | {b['val_miou']:.3f} |")
     f32, bf16 = rec["float32"], rec["bfloat16"]
     steps = "; ".join(f"{phase} step {f32['training'][phase + '_step_s'] * 1e3:.0f} ms float32, "
-                      f"{bf16['training'][phase + '_step_s'] * 1e3:.0f} ms bf16 ({ratio[phase + '_step_time']:.2f}x)"
+                      f"{bf16['training'][phase + '_step_s'] * 1e3:.0f} ms bf16 (bf16 takes "
+                      f"{ratio[phase + '_step_time']:.2f}x as long)"
                       for phase in ("head", "finetune") if phase + "_step_time" in ratio)
-    lines += ["", f"Test mIoU / mAcc: float32 {f32['test']['miou']:.3f} / {f32['test']['macc']:.3f}, bf16 "
+    lines += ["", f"Test mIoU / mAcc (each run's best validation epoch: {f32['test']['epoch']} for float32, "
+              f"{bf16['test']['epoch']} for bf16): float32 {f32['test']['miou']:.3f} / {f32['test']['macc']:.3f}, bf16 "
               f"{bf16['test']['miou']:.3f} / {bf16['test']['macc']:.3f}. {steps}. "
               + origin({"bf16_training.json": rec})]
     return "\n".join(lines)
