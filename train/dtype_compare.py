@@ -22,7 +22,7 @@ from pathlib import Path
 
 from train import knn_probe, run_config
 from train import run as run_lib
-from train.ssl_compare import SCORES, head_result
+from train.ssl_compare import SCORES, CompareError, head_result
 from vitjax.atomic_dir import check_output
 from vitjax.cli_exit import EXIT_REFUSED
 
@@ -34,20 +34,13 @@ PASSTHROUGH = ("init", "blocks", "arch", "resolution", "epochs_head", "epochs_fi
 CURVE = ("phase", "epoch", "train_loss", "val_loss", "val_miou", "val_macc", "step_s")
 
 
-class CompareError(ValueError):
-    """A bad comparison setting; the message is one line."""
-
-
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m {MODULE}", description=__doc__.split("\n")[0])
     p.add_argument("--data", required=True, type=Path, help="VOC-layout dataset directory")
     p.add_argument("--runs", required=True, type=Path, help="the two runs go to RUNS/float32 and RUNS/bfloat16")
     p.add_argument("--json", required=True, type=Path, help="the comparison's JSON")
     p.add_argument("--preset", choices=sorted(run_config.PRESETS), default="cpu", help="train.run's (default cpu)")
-    for name in PASSTHROUGH:
-        field = run_config.FIELDS[name]
-        p.add_argument(run_config.flag(name), type=run_config.flag_type(name), choices=field.metadata["choices"],
-                       default=None, help=f"train.run's: {field.metadata['help']}")
+    run_config.add_passthrough(p, PASSTHROUGH)
     return p
 
 

@@ -104,6 +104,14 @@ def flag_type(name: str) -> type:
     return next(t for t in typing.get_args(hint) if t is not type(None)) if typing.get_args(hint) else hint
 
 
+def add_passthrough(parser: argparse.ArgumentParser, names) -> None:
+    """train.run's flags `names` on another command's parser (default None: not given, train.run decides)."""
+    for name in names:
+        field = FIELDS[name]
+        parser.add_argument(flag(name), type=flag_type(name), choices=field.metadata["choices"], default=None,
+                            help=f"train.run's: {field.metadata['help']}")
+
+
 def check_preset(name: str, overrides: dict) -> None:
     """A preset may change only settings that have a paper default, with values of the field's type."""
     for key, value in overrides.items():

@@ -52,10 +52,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--json", required=True, type=Path, help="the comparison's JSON")
     p.add_argument("--preset", choices=sorted(run_config.PRESETS), default="cpu", help="train.run's (default cpu)")
     p.add_argument("--blocks", type=int, default=None, help="ViT blocks of both backbones (default: all of --ssl's)")
-    for name in PASSTHROUGH:
-        field = run_config.FIELDS[name]
-        p.add_argument(run_config.flag(name), type=run_config.flag_type(name), choices=field.metadata["choices"],
-                       default=None, help=f"train.run's: {field.metadata['help']}")
+    run_config.add_passthrough(p, PASSTHROUGH)
     p.add_argument("--k", type=int, default=knn_probe.K, help=f"k-NN neighbours (default {knn_probe.K})")
     p.add_argument("--temperature", type=float, default=knn_probe.TEMPERATURE,
                    help=f"k-NN vote temperature (default {knn_probe.TEMPERATURE})")
