@@ -94,8 +94,7 @@ def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int, rounds: int
         q.transpose(0, 2, 1, 3), k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3), chunk=chunk, dtype=compute_dtype)[0])
     ln = jax.jit(lambda x: (x - x.mean(-1, keepdims=True)) * jax.lax.rsqrt(x.var(-1, keepdims=True) + cfg.ln_eps))
     square = jnp.ones((SQUARE, SQUARE), compute_dtype or jnp.float32)
-    run, _, _, _, _ = bench.pipeline_vitjax(depth, r, compute_dtype)
-    run = _with_chunk(run, depth, r, compute_dtype, chunk)
+    run = _step(depth, r, compute_dtype, chunk)
     # (timer, calls per frame) of every measured piece; "attention" is the whole attention, split below
     pieces = {
         "patch_embed": [(timer(mm, (rnd(n - 1, 3 * cfg.patch_size**2), cast(rnd(3 * cfg.patch_size**2, d)))), 1)],
@@ -130,10 +129,9 @@ def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int, rounds: int
             "square_matmul_gflops": 2 * SQUARE**3 / med["square"] / 1e9}
 
 
-def _with_chunk(run, depth, r, compute_dtype, chunk):
-    """nav.bench's vitjax pipeline, rebuilt with `chunk` when it differs from the default Execution's."""
-    if chunk == execution_lib.DEFAULT.attention_chunk:
-        return run
+def _step(depth, r, compute_dtype, chunk):
+    """nav.bench's vitjax pipeline (`nav.step` on the bundled frame, random weights of seed 0) with attention
+    blocks of `chunk` queries: a function running one frame."""
     import dataclasses
 
     import jax

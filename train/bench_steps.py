@@ -35,15 +35,12 @@ from vitjax.execution import Execution
 from vitjax.resolution import resolution_error
 
 HEAD = heads.HeadConfig("mlp", len(CLASS_NAMES))  # the authors' MLP head over the project's classes, both sides
-CHUNK_DEFAULT = object()  # jax_stepper: Execution's own attention_chunk
 
 
-def jax_stepper(phase, config, params, images, labels, compute_dtype=None, attention_chunk=CHUNK_DEFAULT):
+def jax_stepper(phase, config, params, images, labels, compute_dtype=None):
     """A function n -> seconds per step of n jitted train steps of `phase` (compiled here, not timed)."""
-    execution = Execution(compute_dtype=compute_dtype) if attention_chunk is CHUNK_DEFAULT else \
-        Execution(compute_dtype=compute_dtype, attention_chunk=attention_chunk)
     tx = steps.optimizer(phase, params)
-    step = steps.make_train_step(config, tx, phase, execution)
+    step = steps.make_train_step(config, tx, phase, Execution(compute_dtype=compute_dtype))
     box = {"state": steps.init_state(jax.tree.map(jnp.copy, params), tx)}
     box["state"], m = step(box["state"], images, labels)  # compile
     jax.block_until_ready(m["loss"])

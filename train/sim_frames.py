@@ -18,13 +18,13 @@ from pathlib import Path
 import cv2
 
 from train.frame_source import FrameSourceError
+from train.make_dataset import SIM_MAPS as MAPS
+from train.voc_writer import JPEG_QUALITY
 
 PREFIX = "sim"
 DEFAULT_FRAMES = 600
-MAPS = ("vitjax_loop", "vitjax_obstacles")  # make_dataset sim's default maps
 HEIGHT = 480  # the robot camera's 640x480
 FOLDER = "sim_frames"
-JPEG_QUALITY = 95
 
 
 def frame_count(spec: str) -> int | None:
@@ -52,7 +52,7 @@ def ensure(spec: str, out: Path, seed: int) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)  # a killed render's leftovers (the run directory is locked to us)
     tmp.mkdir()
     try:
-        for i, stem, rgb, _label in sim_dataset.render_frames(list(MAPS), n, seed, HEIGHT, poses="drift"):
+        for _index, stem, rgb, _label in sim_dataset.render_frames(list(MAPS), n, seed, HEIGHT, poses="drift"):
             if not cv2.imwrite(str(tmp / f"{stem}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
                 raise FrameSourceError(f"cannot write {tmp / stem}.jpg")

@@ -27,6 +27,7 @@ from vitjax.classes import CLASS_NAMES, IGNORE_COLOUR, IGNORE_ID, IGNORE_NAME, v
 
 SPLITS = ("train", "val", "test")
 SOURCES = ("labelme", "gym-duckietown")  # dataset.json "source" of the two importers (make_dataset labelme/sim)
+JPEG_QUALITY = 95  # JPEGImages/: the frames as the camera pipeline would keep them
 # dataset.json carries no format tag (and the bundled dataset must stay byte-identical to what the command
 # writes), so ours are recognised by the fields _Writer always writes.
 RECORD_FIELDS = ("source", "n", "split_seed", "splits", "class_pixel_frequency")
@@ -108,7 +109,7 @@ class _Writer:
             raise ValueError(f"{stem}: image {rgb.shape[:2]} and label {label.shape} sizes differ")
         d = self.tmp / self.splits[index]
         bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-        cv2.imwrite(str(d / "JPEGImages" / f"{stem}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imwrite(str(d / "JPEGImages" / f"{stem}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         np.save(d / "SegmentationClass" / f"{stem}.npy", label.astype(np.int8))  # ids -1..6
         cv2.imwrite(str(d / "SegmentationClassPNG" / f"{stem}.png"), cv2.cvtColor(colorize(label), cv2.COLOR_RGB2BGR))
         vis = cv2.cvtColor(overlay(rgb, label), cv2.COLOR_RGB2BGR)
