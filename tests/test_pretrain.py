@@ -192,3 +192,52 @@ def test_a_bad_simulator_source_is_refused(spec, capsys, tmp_path):
     assert "the simulator source is sim or sim:N" in _refused(capsys, ["--frames", spec, "--out", str(out),
                                                                        "--init", "random", "--preset", "cpu"])
     assert not (out / "sim_frames").exists()
+
+
+def test_ibot_run_resumes_exactly_and_exports_dino_layout(cli, tmp_path):
+    """--patch-loss-weight: both terms logged, kill-and-resume equal to uninterrupted (the masks are a function of
+    (seed, epoch, index) too, the masked_embed is in the checkpoint), dino/ and backbone/ in DINO's layout."""
+    ibot = [*TINY, "--patch-loss-weight", "0.5", "--mask-prob", "1"]
+    full = tmp_path / "full"
+    proc = cli("train.pretrain", "--frames", FRAMES, "--out", full, *ibot)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "patch " in proc.stderr
+    records = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    for r in records:
+        assert r["patch_loss"] > 0 and r["loss"] == pytest.approx(r["cls_loss"] + 0.5 * r["patch_loss"], rel=1e-5)
+    curves = json.loads((full / "curves.json").read_text())
+    assert curves["patch_loss"] == [r["patch_loss"] for r in records]
+    out = tmp_path / "killed"
+    proc = cli("train.pretrain", "--frames", FRAMES, "--out", out, *ibot, "--kill-at-step", "3")
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    proc = cli("train.pretrain", "--out", out, "--resume", "--workers", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    untimed = lambda r: {k: v for k, v in r.items() if k not in ("step_s", "images_per_s")}  # noqa: E731
+    assert [untimed(json.loads(x)) for x in (out / "metrics.jsonl").read_text().splitlines()] == [
+        untimed(r) for r in records]
+    _, resumed = dino_model.load(out / "dino")
+    record, straight = dino_model.load(full / "dino")
+    assert set(straight["student"]) == {"backbone", "head"}  # the masked_embed stays out of DINO's layout
+    for a, b in zip(_leaves(resumed), _leaves(straight), strict=True):
+        np.testing.assert_array_equal(a, b)
+    params, config = vit.load(full / "backbone")
+    assert config.depth == 1
+
+
+def test_runs_from_before_the_patch_loss_resume_as_dino(tmp_path, capsys):
+    cfg = pretrain_config.resolve(pretrain_config.parser("x").parse_args(
+        ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu", "--out", str(tmp_path)]))
+    pretrain_config.write(cfg, tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    for name in pretrain_config.ADDED_FIELDS:
+        del saved[name]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    old = pretrain_config.read(tmp_path / "config.json")
+    assert old == cfg and old.patch_loss_weight == 0
+    base = ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu"]
+    assert "--mask-ratio must satisfy 0 < MIN <= MAX < 1, got 0.6 0.2" in _refused(
+        capsys, [*base, "--out", str(tmp_path / "m"), "--mask-ratio", "0.6", "0.2"])
+    assert "--patch-loss-weight must be >= 0, got -1.0" in _refused(
+        capsys, [*base, "--out", str(tmp_path / "w"), "--patch-loss-weight", "-1"])
+    assert "--mask-prob must be in [0, 1], got 2.0" in _refused(capsys, [*base, "--out", str(tmp_path / "p"),
+                                                                         "--mask-prob", "2"])

@@ -6,6 +6,12 @@
     hyper: {"lr", "weight_decay", "momentum", "teacher_temp": float32 scalars, "freeze_last_layer": bool,
             "key": the step's drop-path key} (train/dino_schedules.py Schedules.at(it))
 
+With `patch_loss_weight` > 0 it is iBOT's step (bytedance/ibot main_ibot.py, the shared-head ViT-S recipe):
+the student sees its global crops with the masked patches' embeddings replaced by its `masked_embed` (1, dim)
+(a student-only tensor: iBOT's teacher has none, and the EMA skips it), the head runs on every token of the
+global crops of both networks, and the loss adds patch_loss_weight * train/patch_loss.py's term, with its own
+centre "center_patch" (1, 1, out_dim). `masks` (B, 2, gh, gw) bool come with the crops (train/patch_masks.py).
+
 In the order DINO does it: teacher forward on the 2 global crops, student forward on all crops (the global ones and
 the local ones as two backbone calls, one per resolution, like MultiCropWrapper), the loss against the old
 centre; gradients clipped per parameter tensor (utils.clip_gradients: g * clip / (||g|| + 1e-6) where that
@@ -31,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from train import dino_loss
+from train import dino_loss, patch_loss
 from train.steps import decay_mask
 from vitjax import dino_head, drop_path, execution as execution_lib, preprocess, vit
 from vitjax.execution import Execution
@@ -39,6 +45,7 @@ from vitjax.execution import Execution
 CLIP_EPS = 1e-6  # utils.clip_gradients: clip / (norm + 1e-6)
 ADAM = {"b1": 0.9, "b2": 0.999, "eps": 1e-8}  # torch.optim.AdamW's defaults, which DINO keeps
 LAST_LAYER = "last_layer"
+MASKED_EMBED = "masked_embed"  # iBOT's student-only mask embedding, (1, dim) like its nn.Parameter
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,24 +55,34 @@ class DinoModel:
     vit: vit.ViTConfig
     head: dino_head.DINOHeadConfig
     drop_path_rate: float = 0.1  # main_dino.py --drop_path_rate
+    patch_loss_weight: float = 0.0  # iBOT's lambda2 (1.0 there); 0: DINO, no masks, no patch tokens through the head
 
 
 def init_params(key, model: DinoModel, backbone=None) -> dict:
-    """{"backbone", "head"}: a random backbone (vit.init) unless one is given, and a fresh DINO head."""
+    """{"backbone", "head"}: a random backbone (vit.init) unless one is given, and a fresh DINO head; with the patch
+    loss also "masked_embed", zeros as iBOT initialises it."""
     k_vit, k_head = jax.random.split(key)
     backbone = vit.init(k_vit, model.vit) if backbone is None else backbone
-    return {"backbone": backbone, "head": dino_head.init(k_head, model.head)}
+    params = {"backbone": backbone, "head": dino_head.init(k_head, model.head)}
+    if model.patch_loss_weight:
+        params[MASKED_EMBED] = jnp.zeros((1, model.vit.dim), jnp.float32)
+    return params
 
 
 def split_last(tree):
     """(body, last): the student tree without the head's last layer, and the last layer alone."""
     head = dict(tree["head"])
     last = head.pop(LAST_LAYER)
-    return {"backbone": tree["backbone"], "head": head}, last
+    return {**tree, "head": head}, last
 
 
 def join_last(body, last):
-    return {"backbone": body["backbone"], "head": {**body["head"], LAST_LAYER: last}}
+    return {**body, "head": {**body["head"], LAST_LAYER: last}}
+
+
+def networks(tree) -> dict:
+    """{"backbone", "head"} of a student or teacher tree: what DINO's checkpoints hold (no masked_embed)."""
+    return {"backbone": tree["backbone"], "head": tree["head"]}
 
 
 def _trainable_last(last, model: DinoModel):
@@ -85,12 +102,15 @@ def optimizers(params, model: DinoModel):
 
 
 def init_state(params, model: DinoModel) -> dict:
-    """The state of step 0: teacher = student (DINO loads the student's state_dict into it), centre zero."""
+    """The state of step 0: teacher = student (DINO loads the student's state_dict into it), centres zero."""
     tx_body, tx_last = optimizers(params, model)
     body, last = split_last(params)
-    return {"student": params, "teacher": jax.tree.map(jnp.array, params),
-            "center": jnp.zeros((1, model.head.out_dim), jnp.float32),
-            "opt": {"body": tx_body.init(body), "last": tx_last.init(_trainable_last(last, model))}}
+    state = {"student": params, "teacher": jax.tree.map(jnp.array, networks(params)),
+             "center": jnp.zeros((1, model.head.out_dim), jnp.float32),
+             "opt": {"body": tx_body.init(body), "last": tx_last.init(_trainable_last(last, model))}}
+    if model.patch_loss_weight:
+        state["center_patch"] = jnp.zeros((1, 1, model.head.out_dim), jnp.float32)
+    return state
 
 
 def clip_gradients(grads, clip: float):
@@ -113,37 +133,72 @@ def _crop_major(crops):
     return preprocess.normalize_uint8(x)
 
 
-def student_forward(params, global_x, local_x, key, model: DinoModel, execution: Execution):
-    """(n_crops * B, out_dim) head outputs: the backbone once per resolution, then the head on all CLS tokens."""
+def student_forward(params, global_x, local_x, key, model: DinoModel, execution: Execution, masks=None):
+    """(n_crops * B, out_dim) head outputs: the backbone once per resolution, then the head on all CLS tokens.
+    With `masks` (2B, N): (CLS outputs, (2B, N, out_dim) the head on the masked global crops' patch tokens)."""
     net = vit.VisionTransformer(model.vit, execution, drop_path_rate=model.drop_path_rate)
     k_global, k_local = jax.random.split(key)
-    feats = [_cls(net.apply({"params": params["backbone"]}, global_x, rngs={drop_path.RNG: k_global}))]
+    mask_args = {} if masks is None else {"patch_mask": masks, "mask_embed": params[MASKED_EMBED]}
+    global_tokens = net.apply({"params": params["backbone"]}, global_x, rngs={drop_path.RNG: k_global}, **mask_args)
+    local_cls = None
     if local_x is not None:
-        feats.append(_cls(net.apply({"params": params["backbone"]}, local_x, rngs={drop_path.RNG: k_local})))
-    return dino_head.apply(params["head"], jnp.concatenate(feats), model.head, execution=execution)
+        local_cls = _cls(net.apply({"params": params["backbone"]}, local_x, rngs={drop_path.RNG: k_local}))
+    if masks is None:
+        feats = [_cls(global_tokens)] + ([] if local_cls is None else [local_cls])
+        return dino_head.apply(params["head"], jnp.concatenate(feats), model.head, execution=execution)
+    out = dino_head.apply(params["head"], global_tokens, model.head, execution=execution)  # (2B, 1 + N, K)
+    cls_out = out[:, 0]
+    if local_cls is not None:
+        cls_out = jnp.concatenate([cls_out, dino_head.apply(params["head"], local_cls, model.head,
+                                                            execution=execution)])
+    return cls_out, out[:, 1:]
 
 
-def teacher_forward(params, global_x, model: DinoModel, execution: Execution):
-    """(2B, out_dim): the teacher (no drop path) on the global crops."""
+def teacher_forward(params, global_x, model: DinoModel, execution: Execution, patches: bool = False):
+    """(2B, out_dim): the teacher (no drop path) on the global crops; with `patches` (CLS outputs, (2B, N,
+    out_dim) patch outputs)."""
     tokens = vit.VisionTransformer(model.vit, execution).apply({"params": params["backbone"]}, global_x)
-    return dino_head.apply(params["head"], _cls(tokens), model.head, execution=execution)
+    if not patches:
+        return dino_head.apply(params["head"], _cls(tokens), model.head, execution=execution)
+    out = dino_head.apply(params["head"], tokens, model.head, execution=execution)  # (2B, 1 + N, K)
+    return out[:, 0], out[:, 1:]
 
 
 def _with_hyper(opt_state, lr, wd):
     return opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": lr, "weight_decay": wd})
 
 
-def _dino_step(state, global_crops, local_crops, hyper, *, model: DinoModel, execution: Execution, clip_grad: float):
+def _crop_major_masks(masks):
+    """(B, 2, gh, gw) bool -> (2B, gh * gw), in _crop_major's order."""
+    b, n = masks.shape[:2]
+    return jnp.swapaxes(masks, 0, 1).reshape(n * b, -1)
+
+
+def _dino_step(state, global_crops, local_crops, hyper, masks=None, *, model: DinoModel, execution: Execution,
+               clip_grad: float):
     global_x = _crop_major(global_crops)  # (2B, G, G, 3)
     local_x = _crop_major(local_crops) if local_crops.shape[1] else None  # (L * B, l, l, 3)
     n_crops = dino_loss.N_GLOBAL + local_crops.shape[1]
-    teacher_out = teacher_forward(state["teacher"], global_x, model, execution)  # (2B, K)
+    ibot = bool(model.patch_loss_weight)
+    if ibot != (masks is not None):
+        raise ValueError("masks are given exactly when the model has a patch loss")
+    if ibot:
+        masks = _crop_major_masks(masks)  # (2B, N)
+        teacher_out, teacher_patch = teacher_forward(state["teacher"], global_x, model, execution, patches=True)
+    else:
+        teacher_out = teacher_forward(state["teacher"], global_x, model, execution)  # (2B, K)
 
     def loss_fn(student):
-        out = student_forward(student, global_x, local_x, hyper["key"], model, execution)
-        return dino_loss.dino_loss(out, teacher_out, state["center"], hyper["teacher_temp"], n_crops)
+        out = student_forward(student, global_x, local_x, hyper["key"], model, execution, masks)
+        if not ibot:
+            loss = dino_loss.dino_loss(out, teacher_out, state["center"], hyper["teacher_temp"], n_crops)
+            return loss, {}
+        cls_out, patch_out = out
+        cls = dino_loss.dino_loss(cls_out, teacher_out, state["center"], hyper["teacher_temp"], n_crops)
+        patch = patch_loss.patch_loss(patch_out, teacher_patch, state["center_patch"], hyper["teacher_temp"], masks)
+        return cls + model.patch_loss_weight * patch, {"cls_loss": cls, "patch_loss": patch}
 
-    loss, grads = jax.value_and_grad(loss_fn)(state["student"])
+    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["student"])
     if clip_grad:
         grads = clip_gradients(grads, clip_grad)
     tx_body, tx_last = optimizers(state["student"], model)
@@ -160,14 +215,17 @@ def _dino_step(state, global_crops, local_crops, hyper, *, model: DinoModel, exe
     new_last = {**last_p, **optax.apply_updates(last_train, last_u)}  # weight_g kept when not trained
     student = join_last(optax.apply_updates(body_p, body_u), new_last)
     m = hyper["momentum"]
-    teacher = jax.tree.map(lambda t, s: t * m + s * (1 - m), state["teacher"], student)
+    teacher = jax.tree.map(lambda t, s: t * m + s * (1 - m), state["teacher"], networks(student))
     center = dino_loss.update_center(state["center"], teacher_out)
     new_state = {"student": student, "teacher": teacher, "center": center, "opt": {"body": opt_body, "last": opt_last}}
-    return new_state, {"loss": loss}
+    if ibot:
+        new_state["center_patch"] = patch_loss.update_patch_center(state["center_patch"], teacher_patch)
+    return new_state, {"loss": loss, **parts}
 
 
 def make_dino_step(model: DinoModel, *, clip_grad: float = 3.0, execution: Execution | None = None):
-    """The jitted step(state, global_crops, local_crops, hyper) -> (state, {"loss"}); the state is donated."""
+    """The jitted step(state, global_crops, local_crops, hyper, masks=None) -> (state, {"loss"} and, with the patch
+    loss, "cls_loss" and "patch_loss"); the state is donated."""
     step = functools.partial(_dino_step, model=model, execution=execution_lib.resolve(execution),
                              clip_grad=clip_grad)
     return jax.jit(step, donate_argnums=0)

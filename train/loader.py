@@ -41,7 +41,8 @@ def _eval_sample(split: Split, index: int, resolution: int):
 
 
 def _batched(pool, jobs, batch_size: int, ahead: int):
-    """Run `jobs` (callables) on `pool`, keeping up to `ahead` batches in flight; yield stacked batches in order."""
+    """Run `jobs` (callables returning tuples of arrays) on `pool`, keeping up to `ahead` batches in flight; yield
+    the tuples' elements stacked, batch by batch, in order."""
     pending = collections.deque()
     jobs = iter(jobs)
     done = False
@@ -55,7 +56,7 @@ def _batched(pool, jobs, batch_size: int, ahead: int):
         if not pending:
             return
         batch = [pending.popleft().result() for _ in range(min(batch_size, len(pending)))]
-        yield np.stack([b[0] for b in batch]), np.stack([b[1] for b in batch])
+        yield tuple(np.stack(parts) for parts in zip(*batch))
 
 
 class Loader:

@@ -4,6 +4,7 @@
     python -m train.pretrain --frames sim:600 --init random --preset cpu --out runs/dino_sim        # the simulator
     python -m train.pretrain --frames logs/ --init runs/dino_vits8_3 --out runs/dino_logs     # DINO's own settings
     python -m train.pretrain --out runs/dino_cpu --resume
+    python -m train.pretrain --frames sim:600 --init random --preset cpu --patch-loss-weight 1 --out runs/ibot_sim  # iBOT
     python -m train.run --data data/duckietown_sim --init runs/dino_cpu/backbone --preset cpu --out runs/ssl
 
 --frames: a folder of images and/or videos, or a video file (train/frame_source.py), or `sim:N`: N unlabelled
@@ -14,6 +15,8 @@ main_dino.py is a flag with its default (train/pretrain_config.py); --preset cpu
 (train/dino_step.py) updates student, teacher and centre; the batch is sharded over all devices; --bf16 runs the
 matmuls in bf16. An epoch is one pass over --epoch-size frames (all by default) in an order and with crops that
 depend only on (seed, epoch), so --resume after a kill ends with exactly the weights of an uninterrupted run.
+--patch-loss-weight > 0 adds iBOT's masked patch self-distillation (train/patch_loss.py; block masks of
+train/patch_masks.py on --mask-prob of the global crops): a loss on every patch token, not only on the CLS token.
 
 Outputs in --out: config.json, metrics.jsonl (per epoch: loss, lr, weight decay, teacher temperature and
 momentum), curves.json and curves.png, checkpoints/ (the latest epoch's full state, orbax), and at the end
@@ -39,8 +42,8 @@ import numpy as np
 from tqdm import tqdm
 
 from sim.client import SimError
-from train import (checkpoints, dino_schedules, dino_step, frame_source, multicrop, plots, pretrain_config, run_lock,
-                   sim_frames)
+from train import (checkpoints, dino_schedules, dino_step, frame_source, multicrop, patch_masks, plots,
+                   pretrain_config, run_lock, sim_frames)
 from train import loader as loader_lib
 from train import run_metrics
 from train.checkpoints import LatestCheckpoint
@@ -55,6 +58,7 @@ PHASE = "dino"  # metrics.jsonl's phase of every record
 REFUSED = (pretrain_config.ConfigError, frame_source.FrameSourceError, store.CheckpointFormatError,
            run_metrics.MetricsError, run_lock.RunInUse, OutputRefused, SimError)
 CURVES = ("loss", "teacher_temp", "momentum", "lr", "weight_decay")
+PATCH_CURVES = ("cls_loss", "patch_loss")  # the two terms, with the patch loss
 
 
 def multicrop_config(cfg) -> multicrop.MultiCropConfig:
@@ -85,7 +89,21 @@ def initial_backbone(cfg) -> tuple[dict | None, vit.ViTConfig, str]:
 def model_of(cfg, vit_cfg: vit.ViTConfig) -> dino_step.DinoModel:
     head = dino_head.DINOHeadConfig(in_dim=vit_cfg.dim, out_dim=cfg.out_dim, hidden_dim=cfg.head_hidden,
                                     bottleneck_dim=cfg.bottleneck, norm_last_layer=cfg.norm_last_layer)
-    return dino_step.DinoModel(vit_cfg, head, cfg.drop_path_rate)
+    return dino_step.DinoModel(vit_cfg, head, cfg.drop_path_rate, cfg.patch_loss_weight)
+
+
+def mask_config(cfg) -> patch_masks.MaskConfig | None:
+    """The global crops' masks, or None without the patch loss."""
+    return patch_masks.MaskConfig(cfg.mask_prob, tuple(cfg.mask_ratio)) if cfg.patch_loss_weight else None
+
+
+def sample(frame, rng, crops: multicrop.MultiCropConfig, masks: patch_masks.MaskConfig | None, patch: int):
+    """One image's (global, local) crops and, with `masks`, its global crops' (2, gh, gw) masks drawn after them."""
+    global_crops, local_crops = multicrop.multicrop(frame, rng, crops)
+    if masks is None:
+        return global_crops, local_crops
+    grid = (crops.global_size // patch,) * 2
+    return global_crops, local_crops, patch_masks.masks(rng, global_crops.shape[0], grid, masks)
 
 
 def iterations_per_epoch(cfg, n_frames: int) -> int:
@@ -97,11 +115,13 @@ def iterations_per_epoch(cfg, n_frames: int) -> int:
     return size // cfg.batch_size
 
 
-def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig):
-    """The epoch's batches (global (B, 2, G, G, 3), local (B, L, l, l, 3)): frames in the order
-    permutation(seed, epoch) (DINO's shuffled sampler, drop_last), crops from sample_rng(seed, epoch, k)."""
+def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig, patch: int = 8):
+    """The epoch's batches (global (B, 2, G, G, 3), local (B, L, l, l, 3)[, masks (B, 2, G/8, G/8) with the patch
+    loss]): frames in the order permutation(seed, epoch) (DINO's shuffled sampler, drop_last), crops and masks from
+    sample_rng(seed, epoch, k)."""
     order = np.random.default_rng([cfg.seed, epoch]).permutation(len(frames))[: niter * cfg.batch_size]
-    jobs = [(lambda k=k, i=int(i): multicrop.multicrop(frames[i], multicrop.sample_rng(cfg.seed, epoch, k), crops))
+    masks = mask_config(cfg)
+    jobs = [(lambda k=k, i=int(i): sample(frames[i], multicrop.sample_rng(cfg.seed, epoch, k), crops, masks, patch))
             for k, i in enumerate(order)]
     return loader_lib._batched(pool_loader.pool, jobs, cfg.batch_size, pool_loader.ahead)
 
@@ -109,7 +129,8 @@ def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multi
 def write_curves(out: Path, records: list[dict]) -> None:
     """curves.json ({name: per-epoch values}) and curves.png (loss, teacher temperature, teacher momentum)."""
     epochs = [r["epoch"] for r in records]
-    data = {"epoch": epochs} | {k: [r[k] for r in records] for k in CURVES}
+    names = CURVES + tuple(k for k in PATCH_CURVES if all(k in r for r in records))
+    data = {"epoch": epochs} | {k: [r[k] for r in records] for k in names}
     write_whole(out / "curves.json", lambda p: p.write_text(json.dumps(data, indent=1) + "\n"))
     panels = [plots._panel({name: (epochs, data[key])}, title, []) for key, name, title in
               (("loss", "loss", "DINO loss per epoch"), ("teacher_temp", "teacher temp", "teacher temperature"),
@@ -120,6 +141,7 @@ def write_curves(out: Path, records: list[dict]) -> None:
 def export(out: Path, state, model: dino_step.DinoModel, cfg, epochs: int, source: str) -> list[str]:
     """backbone/ (the teacher's), dino/ and, with torch, checkpoint.pth; returns what was written."""
     host = jax.device_get(state)
+    host = host | {"student": dino_step.networks(host["student"])}  # DINO's layout: no iBOT masked_embed
     record = {"pretrain": str(out), "epochs": epochs, "init": source, "frames": cfg.frames}
     with checkpoints.orbax_quiet():
         vit.save(out / "backbone", host["teacher"]["backbone"], model.vit, record, overwrite=True)
@@ -174,28 +196,34 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
                 t0, losses = time.perf_counter(), []
                 bar = tqdm(total=niter, desc=f"dino {epoch + 1}/{cfg.epochs}", unit="step", leave=False,
                            disable=not sys.stderr.isatty())
-                for i, (global_crops, local_crops) in enumerate(epoch_batches(pool, frames, cfg, epoch, niter, crops)):
+                batches = epoch_batches(pool, frames, cfg, epoch, niter, crops, vit_cfg.patch_size)
+                for i, batch in enumerate(batches):
                     it = epoch * niter + i
                     if kill_at is not None and it == kill_at:
                         os.kill(os.getpid(), signal.SIGKILL)  # tests: die mid-epoch
                     hyper = dino_step.hyper_arrays(sched.at(it), jax.random.fold_in(drop_key, it))
-                    state, m = step(state, *place.batch(global_crops, local_crops), hyper)
-                    losses.append(m["loss"])
+                    global_crops, local_crops, *masks = place.batch(*batch)
+                    state, m = step(state, global_crops, local_crops, hyper, *masks)
+                    losses.append(m)
                     bar.update(1)
                 bar.close()
-                loss = float(np.mean(jax.device_get(losses)))
+                means = {k: float(np.mean([x[k] for x in jax.device_get(losses)])) for k in losses[0]}
+                loss = means["loss"]
                 seconds = time.perf_counter() - t0
                 last = sched.at(epoch * niter + niter - 1)
                 record = {"phase": PHASE, "epoch": epoch + 1, "loss": loss, "lr": last["lr"],
                           "weight_decay": last["weight_decay"], "teacher_temp": last["teacher_temp"],
                           "momentum": last["momentum"], "step_s": seconds / niter,
-                          "images_per_s": niter * cfg.batch_size / seconds}
+                          "images_per_s": niter * cfg.batch_size / seconds,
+                          **{k: v for k, v in means.items() if k != "loss"}}
                 if not np.isfinite(loss):
                     raise pretrain_config.ConfigError(f"epoch {epoch + 1}: the loss is {loss}; stopping (DINO "
                                                       "stops too: try a lower --lr or --teacher-temp)")
                 print(f"dino {epoch + 1}/{cfg.epochs}: loss {loss:.4f}, lr {last['lr']:.2e}, teacher temp "
                       f"{last['teacher_temp']:.4f}, momentum {last['momentum']:.5f}, {record['step_s'] * 1e3:.0f} "
-                      f"ms/step, {record['images_per_s']:.1f} images/s", file=sys.stderr)
+                      f"ms/step, {record['images_per_s']:.1f} images/s"
+                      + (f" (CLS {means['cls_loss']:.4f}, patch {means['patch_loss']:.4f})" if "patch_loss" in means
+                         else ""), file=sys.stderr)
                 log.append(record)
                 ck.save(epoch + 1, state)
                 write_curves(out, log.records)

@@ -63,6 +63,10 @@ class PretrainConfig:
     hue: float = _s(0.1, help="colour jitter hue strength (turns, <= 0.5)")
     p_grayscale: float = _s(0.2, help="probability of grayscale per view")
     p_solarize: float = _s(0.2, help="probability of solarisation of the second global view")
+    # iBOT's masked patch prediction (bytedance/ibot): the dense objective DINO's CLS loss lacks
+    patch_loss_weight: float = _s(0.0, help="weight of iBOT's masked patch loss (iBOT: 1.0); 0: DINO alone")
+    mask_prob: float = _s(0.5, help="share of global crops masked for the patch loss")
+    mask_ratio: tuple[float, float] = _s((0.1, 0.5), help="masked share of a masked crop's patches")
     # run
     epoch_size: int = _s(0, help="frames per epoch, drawn without replacement (0: all)")
     video_every: int = _s(10, help="keep every N-th frame of a video", resumable=True)
@@ -74,6 +78,8 @@ class PretrainConfig:
 
 FIELDS = {f.name: f for f in dataclasses.fields(PretrainConfig)}
 REQUIRED = tuple(n for n, f in FIELDS.items() if f.default is dataclasses.MISSING)
+# fields added after runs were made: a config.json without them resumes with their defaults (the old behaviour)
+ADDED_FIELDS = ("patch_loss_weight", "mask_prob", "mask_ratio")
 RESUMABLE = tuple(n for n, f in FIELDS.items() if f.metadata["resumable"])
 # cpu: a 3-block ViT-S/8 on 64 px global and 32 px local crops with a small head: ~1 s a step of 16 images on a
 # 2-core CPU. Every field stays a flag: e.g. --epochs 30 for a longer run.
@@ -137,7 +143,9 @@ def check(cfg: PretrainConfig) -> None:
     if cfg.warmup_epochs > cfg.epochs or cfg.warmup_teacher_temp_epochs > cfg.epochs:
         raise ConfigError(f"the warm-ups ({cfg.warmup_epochs}, {cfg.warmup_teacher_temp_epochs} epochs) must fit in "
                           f"--epochs {cfg.epochs}")
-    for name in ("p_jitter", "p_grayscale", "p_solarize"):
+    if cfg.patch_loss_weight < 0:
+        raise ConfigError(f"--patch-loss-weight must be >= 0, got {cfg.patch_loss_weight}")
+    for name in ("p_jitter", "p_grayscale", "p_solarize", "mask_prob"):
         if not 0 <= getattr(cfg, name) <= 1:
             raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
     for name in ("brightness", "contrast", "saturation"):
@@ -149,6 +157,9 @@ def check(cfg: PretrainConfig) -> None:
         raise ConfigError(f"--drop-path-rate must be in [0, 1), got {cfg.drop_path_rate}")
     if cfg.blocks is not None and not 1 <= cfg.blocks <= 12:
         raise ConfigError(f"--blocks must be 1..12, got {cfg.blocks}")
+    lo, hi = cfg.mask_ratio
+    if not 0 < lo <= hi < 1:
+        raise ConfigError(f"--mask-ratio must satisfy 0 < MIN <= MAX < 1, got {lo} {hi}")
     if min(cfg.teacher_temp, cfg.warmup_teacher_temp) <= 0:
         raise ConfigError("the teacher temperatures must be > 0")
 
@@ -185,11 +196,11 @@ def read(path) -> PretrainConfig:
     if not isinstance(saved, dict):
         raise ConfigError(f"{path} is not a JSON object of settings (edited?)")
     unknown = sorted(set(saved) - set(FIELDS))
-    missing = [n for n in FIELDS if n not in saved]
+    missing = [n for n in FIELDS if n not in saved and n not in ADDED_FIELDS]
     if unknown or missing:
         raise ConfigError(f"{path}: " + (f"unknown field {unknown[0]!r}" if unknown else
                                          f"field {missing[0]!r} is missing") + " (edited?)")
-    cfg = PretrainConfig(**{n: _typed(path, n, saved[n]) for n in FIELDS})
+    cfg = PretrainConfig(**{n: _typed(path, n, saved[n]) for n in FIELDS if n in saved})
     try:
         check(cfg)
     except ConfigError as e:

@@ -196,7 +196,9 @@ class VisionTransformer(nn.Module):
 
     `images`: float32 (B, H, W, 3), already normalised with the ImageNet mean/std; H, W multiples of 8.
     `pos_embed`: the embedding already resized to this grid (`pos_embed_for`), instead of interpolating the
-    `pos_embed` parameter on every call. `keep_attention`: see the module docstring.
+    `pos_embed` parameter on every call. `keep_attention`: see the module docstring. `patch_mask` (B, N) bool
+    with `mask_embed` (1, 384): masked image modelling (the iBOT student of train.pretrain --patch-loss-weight):
+    every masked patch's embedding is replaced by `mask_embed` before the CLS token and position embedding.
     """
 
     config: ViTConfig
@@ -204,7 +206,8 @@ class VisionTransformer(nn.Module):
     drop_path_rate: float = 0.0  # stochastic depth in training (the DINO student: 0.1); not architecture
 
     @nn.compact
-    def __call__(self, images, *, pos_embed=None, keep_attention: str | None = None):
+    def __call__(self, images, *, pos_embed=None, keep_attention: str | None = None, patch_mask=None,
+                 mask_embed=None):
         c = self.config
         if keep_attention not in KEEP_ATTENTION:
             raise ValueError(f"keep_attention must be one of {KEEP_ATTENTION}, got {keep_attention!r}")
@@ -214,6 +217,8 @@ class VisionTransformer(nn.Module):
         b, h, w, _ = images.shape
         gh, gw = h // c.patch_size, w // c.patch_size
         x = PatchEmbed(c, self.execution, name="patch_embed")(images).reshape(b, gh * gw, c.dim)
+        if patch_mask is not None:
+            x = jnp.where(patch_mask[..., None], mask_embed.astype(x.dtype), x)  # (B, N, 384)
         x = jnp.concatenate([jnp.broadcast_to(cls_token, (b, 1, c.dim)), x], axis=1)  # (B, 1 + N, 384)
         if pos_embed is None:
             pos_embed = pos_embed_lib.resize_pos_embed(pos_param, (gh, gw), c.pos_grid)
