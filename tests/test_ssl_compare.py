@@ -105,3 +105,39 @@ def test_existing_runs_are_not_reused(compared, data, ssl, capsys):
     before = (base / "c.json").read_text()
     _refused(capsys, argv, "runs/random already exists; choose another --runs")
     assert (base / "c.json").read_text() == before
+
+
+def test_eval_data_scores_both_probes_on_every_split_pooled(data, ssl, tmp_path, capsys):
+    """--eval-data: the k-NN on the pooled splits equals knn_probe on them; the heads are each run's model/ scored
+    by train.evaluate on the same images; a dataset of other classes is refused before any run."""
+    extra = synthetic_voc.write(tmp_path / "extra", size=32, counts=(("train", 2), ("val", 1), ("test", 1)), seed=5)
+    argv = ["--ssl", str(ssl[0]), "--data", str(data), "--eval-data", str(extra), "--runs", str(tmp_path / "runs"),
+            "--json", str(tmp_path / "c.json"), *TINY]
+    assert ssl_compare.main(argv) == 0
+    assert "--eval-data" in capsys.readouterr().out
+    rec = json.loads((tmp_path / "c.json").read_text())
+    assert rec["eval_data"] == {"data": str(extra), "splits": "train+val+test", "images": 4}
+    from train import evaluate, steps, voc_dataset
+    from train import loader as loader_lib
+
+    names = voc_dataset.read_class_names(data)
+    pooled = ssl_compare.pooled_splits(extra, names)
+    loader = loader_lib.Loader(1)
+    try:
+        want = knn_probe.probe(ssl[1], vit.ViTConfig(depth=1), voc_dataset.load_split(data, "train"), pooled, 32,
+                               len(names), loader, k=5)
+        model = segmenter.load(tmp_path / "runs" / "random")
+        head = evaluate.evaluate(model.params, model.config, pooled, 32, loader, steps.Placement.create(1))
+    finally:
+        loader.close()
+    got = rec["ssl"]["eval_data"]
+    assert {k: got["knn"][k] for k in ("miou", "macc", "patches")} == {k: want[k] for k in ("miou", "macc", "patches")}
+    assert got["knn"]["patches"] == 4 * 9
+    assert {k: rec["random"]["eval_data"]["head"][k] for k in ("miou", "macc", "patches")} == \
+        {k: head[k] for k in ("miou", "macc", "patches")}
+    for part in ("head", "knn"):
+        assert rec["delta"]["eval_data"][part]["miou"] == got[part]["miou"] - rec["random"]["eval_data"][part]["miou"]
+    (extra / "class_names.txt").write_text("_background_\nroad\n")
+    argv[argv.index(str(tmp_path / "runs"))] = str(tmp_path / "runs2")
+    _refused(capsys, argv, f"--eval-data {extra}: its classes ['_background_', 'road'] differ from --data's")
+    assert not (tmp_path / "runs2").exists()

@@ -4,6 +4,9 @@
         --json results/ssl_vs_random.json
     python -m train.ssl_compare --ssl runs/dino_cpu/backbone --data data/duckietown_sim --runs runs/ssl_compare_e10 \
         --epochs-head 10 --json results/ssl_vs_random_e10.json      # any head-phase setting of train.run
+    python -m train.make_dataset sim --out data/sim_eval --n 200 --seed 123 --resolution 240 --poses lane
+    python -m train.ssl_compare --ssl runs/dino_cpu/backbone --data data/duckietown_sim --eval-data data/sim_eval \
+        --runs runs/ssl_compare_eval --json results/ssl_vs_random.json   # also scored on 200 more frames
 
 For each backbone, `random` (DINO's initialisation with --seed: what train.run --init random starts from) and
 `ssl` (--ssl, a ViT backbone directory such as train.pretrain's RUN/backbone), with --blocks blocks (default: all
@@ -13,6 +16,9 @@ of --ssl's, for both):
   2. `python -m train.run --phase head --preset P --init random|SSL --blocks B --out RUNS/<random|ssl>` with the
      same seed, data and settings (in this process): the backbone stays frozen, only the head learns; its test
      metrics are RUNS/<name>/test_metrics.json (best validation epoch).
+--eval-data: a second labelled dataset with the same classes whose every split, pooled, is scored by both probes
+too (the k-NN still votes with --data's train split; each head run's model/ is evaluated at its resolution): the
+bundled test split is 15 frames, too few to rank two close backbones.
 Writes one JSON (the run record, then {"random": {...}, "ssl": {...}, "delta": ssl - random, "settings": ...})
 and prints a table of test mIoU / mAcc. RUNS/random and RUNS/ssl must not exist yet (a run is never reused or
 overwritten). Everything is checked before the first run starts: --ssl is a ViT backbone directory, the data,
@@ -26,10 +32,10 @@ import json
 import sys
 from pathlib import Path
 
-from train import evaluate, knn_probe, run_config
+from train import evaluate, knn_probe, run_config, steps, voc_dataset
 from train import loader as loader_lib
 from train import run as run_lib
-from vitjax import store
+from vitjax import segmenter, store
 from vitjax.atomic_dir import check_output
 from vitjax.cli_exit import EXIT_REFUSED
 
@@ -38,6 +44,7 @@ NAMES = ("random", "ssl")
 # train.run settings passed through to both head runs (the rest comes from --preset and the paper's defaults)
 PASSTHROUGH = ("resolution", "epochs_head", "epoch_size", "batch_size", "lr_head", "head", "seed", "workers")
 SCORES = ("miou", "macc", "f1", "acc", "patches")
+EVAL_SPLITS = ("train", "val", "test")
 
 
 class CompareError(ValueError):
@@ -49,6 +56,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--ssl", required=True, type=Path, help="the self-supervised ViT backbone directory")
     p.add_argument("--data", required=True, type=Path, help="VOC-layout dataset directory")
     p.add_argument("--runs", required=True, type=Path, help="the two head runs go to RUNS/random and RUNS/ssl")
+    p.add_argument("--eval-data", type=Path, default=None,
+                   help="a second labelled dataset (same classes), every split pooled, scored by both probes too")
     p.add_argument("--json", required=True, type=Path, help="the comparison's JSON")
     p.add_argument("--preset", choices=sorted(run_config.PRESETS), default="cpu", help="train.run's (default cpu)")
     p.add_argument("--blocks", type=int, default=None, help="ViT blocks of both backbones (default: all of --ssl's)")
@@ -57,6 +66,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--temperature", type=float, default=knn_probe.TEMPERATURE,
                    help=f"k-NN vote temperature (default {knn_probe.TEMPERATURE})")
     return p
+
+
+def inputs_of(args) -> list[tuple[str, Path]]:
+    """The inputs no output may be, contain or lie inside."""
+    return [("--data", args.data), ("--ssl", args.ssl)] + ([("--eval-data", args.eval_data)] if args.eval_data else [])
 
 
 def run_argv(args, name: str, blocks: int) -> list[str]:
@@ -78,7 +92,7 @@ def check_runs(args, blocks: int) -> dict:
         out = args.runs / name
         if out.exists():
             raise CompareError(f"--runs {args.runs}: {out} already exists; choose another --runs (runs are not reused)")
-        check_output(out, overwrite=False, inputs=[("--data", args.data), ("--ssl", args.ssl)], flag="--runs")
+        check_output(out, overwrite=False, inputs=inputs_of(args), flag="--runs")
         cfgs[name] = run_config.resolve(run_config.parser(run_lib.__doc__).parse_args(run_argv(args, name, blocks)))
     return cfgs
 
@@ -91,6 +105,25 @@ def head_result(run_dir: Path) -> dict:
     except (OSError, ValueError) as e:
         raise CompareError(f"cannot read {path}: {e}") from None
     return {k: test[k] for k in SCORES} | {"epoch": test["epoch"], "training": evaluate.training_time(run_dir)}
+
+
+def pooled_splits(data: Path, names) -> voc_dataset.Split:
+    """Every split of --eval-data as one (train, val, test, in that order); its classes must be --data's."""
+    theirs = voc_dataset.read_class_names(data)
+    if list(theirs) != list(names):
+        raise CompareError(f"--eval-data {data}: its classes {list(theirs)} differ from --data's {list(names)}")
+    splits = [voc_dataset.load_split(data, s, len(names)) for s in EVAL_SPLITS if (data / s).is_dir()]
+    if not splits:
+        raise CompareError(f"--eval-data {data}: no split ({', '.join(EVAL_SPLITS)}) in it")
+    return voc_dataset.Split("+".join(s.name for s in splits), sum((s.images for s in splits), ()),
+                             sum((s.labels for s in splits), ()), sum((s.files for s in splits), ()))
+
+
+def head_on(run_dir: Path, split, resolution: int, loader) -> dict:
+    """The head run's model/ scored on `split` at `resolution` (train.evaluate's scores)."""
+    model = segmenter.load(run_dir)
+    scores = evaluate.evaluate(model.params, model.config, split, resolution, loader, steps.Placement.create(1))
+    return {k: scores[k] for k in SCORES}
 
 
 def _entry(result: dict) -> dict:
@@ -123,7 +156,7 @@ def report_table(report: dict) -> str:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    inputs = [("--data", args.data), ("--ssl", args.ssl)]
+    inputs = inputs_of(args)
     try:
         if not args.ssl.is_dir():
             raise CompareError(f"--ssl {args.ssl}: no such directory (a ViT backbone directory, e.g. "
@@ -135,11 +168,14 @@ def main(argv=None) -> int:
         cfgs = check_runs(args, blocks)
         resolution, seed = cfgs["random"].resolution, cfgs["random"].seed
         names, train, test = knn_probe.load_data(args.data, "test")
+        extra = pooled_splits(args.eval_data, names) if args.eval_data else None
         backbone = {"random": knn_probe.random_backbone(seed, blocks), "ssl": (ssl_params, ssl_config)}
         loader = loader_lib.Loader(cfgs["random"].workers)
         try:  # the probes first: seconds, and a bad --k is refused before any training
             knn = {name: knn_probe.probe(*backbone[name], train, test, resolution, len(names), loader, k=args.k,
                                          temperature=args.temperature) for name in NAMES}
+            knn_extra = {name: knn_probe.probe(*backbone[name], train, extra, resolution, len(names), loader,
+                                               k=args.k, temperature=args.temperature) for name in NAMES} if extra else {}
         finally:
             loader.close()
         for name in NAMES:
@@ -151,6 +187,13 @@ def main(argv=None) -> int:
                 raise CompareError(f"the head run on the {name} backbone ({args.runs / name}) stopped with exit "
                                    f"code {code} (its error is above)")
             head[name] = head_result(args.runs / name)
+        head_extra = {}
+        if extra:
+            loader = loader_lib.Loader(cfgs["random"].workers)
+            try:
+                head_extra = {name: head_on(args.runs / name, extra, resolution, loader) for name in NAMES}
+            finally:
+                loader.close()
         report = {"ssl_backbone": str(args.ssl), "pretraining": pretraining_record(args.ssl),
                   "data": str(args.data), "runs": str(args.runs),
                   "settings": {k: v for k, v in run_config.trained_with(cfgs["random"]).items() if k != "init"}
@@ -158,8 +201,15 @@ def main(argv=None) -> int:
         for name in NAMES:
             report[name] = {"init": cfgs[name].init, "run": str(args.runs / name), "head": head[name],
                             "knn": _entry(knn[name])}
+            if extra:
+                report[name]["eval_data"] = {"head": head_extra[name], "knn": _entry(knn_extra[name])}
         report["delta"] = {part: {k: report["ssl"][part][k] - report["random"][part][k] for k in ("miou", "macc")}
                            for part in ("head", "knn")}
+        if extra:
+            report["eval_data"] = {"data": str(args.eval_data), "splits": extra.name, "images": len(extra)}
+            report["delta"]["eval_data"] = {part: {k: report["ssl"]["eval_data"][part][k]
+                                                   - report["random"]["eval_data"][part][k] for k in ("miou", "macc")}
+                                            for part in ("head", "knn")}
         knn_probe.write_json(args.json, report, MODULE, argv, inputs)
     except (ValueError, store.CheckpointFormatError) as e:  # CompareError, ConfigError, DatasetError, ProbeError
         print(f"ssl_compare: error: {e}", file=sys.stderr)
@@ -170,6 +220,9 @@ def main(argv=None) -> int:
     print(f"test split of {args.data}: ViT blocks {blocks}, resolution {resolution}, head phase only "
           f"(epochs {cfgs['random'].epochs_head} x {cfgs['random'].epoch_size} images); k-NN k {args.k}")
     print(report_table(report))
+    if args.eval_data:
+        print(f"--eval-data {args.eval_data} ({report['eval_data']['images']} images, {report['eval_data']['splits']}):")
+        print(report_table({n: report[n]["eval_data"] for n in (*NAMES, "delta")}))
     print(f"wrote {args.json}")
     return 0
 
