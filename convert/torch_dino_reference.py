@@ -219,7 +219,8 @@ class IBOTLoss(nn.Module):
 
     def __init__(self, out_dim, n_crops, teacher_temp_schedule, lambda2=1.0, student_temp=0.1, center_momentum=0.9):
         super().__init__()
-        self.student_temp, self.center_momentum, self.n_crops, self.lambda2 = student_temp, center_momentum, n_crops, lambda2
+        self.student_temp, self.center_momentum = student_temp, center_momentum
+        self.n_crops, self.lambda2 = n_crops, lambda2
         self.register_buffer("center", torch.zeros(1, out_dim))
         self.register_buffer("center2", torch.zeros(1, 1, out_dim))
         self.teacher_temp_schedule = np.asarray(teacher_temp_schedule)
@@ -251,9 +252,10 @@ class IBOTLoss(nn.Module):
 
     @torch.no_grad()
     def update_center(self, teacher_cls, teacher_patch):
-        self.center = self.center * self.center_momentum + teacher_cls.mean(0, keepdim=True) * (1 - self.center_momentum)
+        m = self.center_momentum
+        self.center = self.center * m + teacher_cls.mean(0, keepdim=True) * (1 - m)
         patch_center = torch.sum(teacher_patch.mean(1), dim=0, keepdim=True) / len(teacher_patch)
-        self.center2 = self.center2 * self.center_momentum + patch_center * (1 - self.center_momentum)
+        self.center2 = self.center2 * m + patch_center * (1 - m)
 
 
 def ibot_step(student, teacher, loss_fn, optimizer, crops, masks, epoch, lr, wd, momentum, clip_grad=3.0,

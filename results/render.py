@@ -218,30 +218,50 @@ def _colour(settings: dict) -> str:
     return f"; colour augmentation changed from DINO's: {', '.join(changed)}" if changed else ""
 
 
+def _method(p: dict) -> str:
+    """DINO, or iBOT (DINO + the masked patch loss) with its weight and masks."""
+    if not p.get("patch_loss_weight"):
+        return "DINO"
+    lo, hi = p["mask_ratio"]
+    return (f"iBOT (DINO + masked patch loss, weight {p['patch_loss_weight']:g}, {p['mask_prob']:g} of the global "
+            f"crops masked, {lo:g}-{hi:g} of their patches)")
+
+
 def ssl(results: Path) -> str:
     """The self-supervised backbone against a random one (train.ssl_compare), with what pretrained it."""
     rec = load(results, "ssl_vs_random.json")
     pre, st = rec.get("pretraining") or {}, rec["settings"]
     lines = []
+    method = "self-supervised"
     if pre:
         p = pre["settings"]
         last = pre["epochs"][-1]
-        lines.append(f"Pretrained with `train.pretrain --preset cpu` ({p['blocks']} blocks, {p['global_size']} px "
-                     f"global and {p['local_crops_number']} x {p['local_size']} px local crops, out_dim "
-                     f"{p['out_dim']}, batch {p['batch_size']}, lr {p['lr']:g} for a batch of 256, teacher momentum "
-                     f"{p['momentum_teacher']:g}{_colour(p)}) for {len(pre['epochs'])} epochs of {p['epoch_size']} frames on "
-                     f"`{p['frames']}`" + (f" ({pre['seconds'] / 60:.0f} minutes)" if pre.get("seconds") else "")
-                     + f"; DINO loss {pre['epochs'][0]['loss']:.2f} after the first epoch, {last['loss']:.2f} after "
-                     f"the last (a uniform prediction scores ln {p['out_dim']} = {math.log(p['out_dim']):.2f}).")
+        method = _method(p)
+        lines.append(f"Pretrained with `train.pretrain --preset cpu`, {method}: {p['blocks']} blocks, "
+                     f"{p['global_size']} px global and {p['local_crops_number']} x {p['local_size']} px local crops, "
+                     f"out_dim {p['out_dim']}, batch {p['batch_size']}, lr {p['lr']:g} for a batch of 256, teacher "
+                     f"momentum {p['momentum_teacher']:g}{_colour(p)}; {len(pre['epochs'])} epochs of "
+                     f"{p['epoch_size']} frames on `{p['frames']}`"
+                     + (f" ({pre['seconds'] / 60:.0f} minutes)" if pre.get("seconds") else "")
+                     + f"; loss {pre['epochs'][0]['loss']:.2f} after the first epoch, {last['loss']:.2f} after "
+                     f"the last (DINO's term alone scores ln {p['out_dim']} = {math.log(p['out_dim']):.2f} for a "
+                     "uniform prediction).")
+    extra = rec.get("eval_data")
     lines.append(f"Both backbones {st['blocks']} blocks; head phase only, the same budget ({st['epochs_head']} epochs "
                  f"of {st['epoch_size']} images at {st['resolution']}, seed {st['seed']}); k-NN: the train split's "
-                 f"labelled patches vote for each test patch (k {st['k']}, temperature {st['temperature']:g}). Test "
-                 "split, mIoU / mAcc:")
-    lines += ["", "| backbone | head trained, frozen backbone | k-NN on frozen features |", "|---|---|---|"]
-    for name, label in (("random", "random (DINO's initialisation)"), ("ssl", "DINO on unlabelled frames")):
+                 f"labelled patches vote for each test patch (k {st['k']}, temperature {st['temperature']:g}). "
+                 f"mIoU / mAcc on the test split ({rec['random']['head']['patches']} patches)"
+                 + (f" and on `{extra['data']}` ({extra['images']} more frames, every split, "
+                    f"{rec['random']['eval_data']['head']['patches']} patches)" if extra else "") + ":")
+    header = "| backbone | head, test split | k-NN, test split |"
+    if extra:
+        header += " head, more frames | k-NN, more frames |"
+    lines += ["", header, "|---" * header.count(" | ") + "|---|"]
+    ssl_label = method.split(" (")[0] + " on unlabelled frames"
+    for name, label in (("random", "random (DINO's initialisation)"), ("ssl", ssl_label)):
         r = rec[name]
-        lines.append(f"| {label} | {r['head']['miou']:.3f} / {r['head']['macc']:.3f} | "
-                     f"{r['knn']['miou']:.3f} / {r['knn']['macc']:.3f} |")
+        parts = [r["head"], r["knn"]] + ([r["eval_data"]["head"], r["eval_data"]["knn"]] if extra else [])
+        lines.append(f"| {label} | " + " | ".join(f"{x['miou']:.3f} / {x['macc']:.3f}" for x in parts) + " |")
     return "\n".join(lines + ["", origin({"ssl_vs_random.json": rec})])
 
 

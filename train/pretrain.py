@@ -4,7 +4,7 @@
     python -m train.pretrain --frames sim:600 --init random --preset cpu --out runs/dino_sim        # the simulator
     python -m train.pretrain --frames logs/ --init runs/dino_vits8_3 --out runs/dino_logs     # DINO's own settings
     python -m train.pretrain --out runs/dino_cpu --resume
-    python -m train.pretrain --frames sim:600 --init random --preset cpu --patch-loss-weight 1 --out runs/ibot_sim  # iBOT
+    python -m train.pretrain --frames sim:600 --init random --preset cpu --patch-loss-weight 1 --out runs/ibot_sim
     python -m train.run --data data/duckietown_sim --init runs/dino_cpu/backbone --preset cpu --out runs/ssl
 
 --frames: a folder of images and/or videos, or a video file (train/frame_source.py), or `sim:N`: N unlabelled

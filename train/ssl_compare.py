@@ -174,8 +174,9 @@ def main(argv=None) -> int:
         try:  # the probes first: seconds, and a bad --k is refused before any training
             knn = {name: knn_probe.probe(*backbone[name], train, test, resolution, len(names), loader, k=args.k,
                                          temperature=args.temperature) for name in NAMES}
-            knn_extra = {name: knn_probe.probe(*backbone[name], train, extra, resolution, len(names), loader,
-                                               k=args.k, temperature=args.temperature) for name in NAMES} if extra else {}
+            knn_extra = {} if extra is None else {
+                name: knn_probe.probe(*backbone[name], train, extra, resolution, len(names), loader, k=args.k,
+                                      temperature=args.temperature) for name in NAMES}
         finally:
             loader.close()
         for name in NAMES:
@@ -221,7 +222,8 @@ def main(argv=None) -> int:
           f"(epochs {cfgs['random'].epochs_head} x {cfgs['random'].epoch_size} images); k-NN k {args.k}")
     print(report_table(report))
     if args.eval_data:
-        print(f"--eval-data {args.eval_data} ({report['eval_data']['images']} images, {report['eval_data']['splits']}):")
+        ev = report["eval_data"]
+        print(f"--eval-data {args.eval_data} ({ev['images']} images, {ev['splits']}):")
         print(report_table({n: report[n]["eval_data"] for n in (*NAMES, "delta")}))
     print(f"wrote {args.json}")
     return 0
