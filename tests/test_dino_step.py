@@ -220,8 +220,10 @@ TWO_DEVICES = textwrap.dedent("""
     from train.steps import Placement
     from vitjax import dino_head, vit
     assert len(jax.devices()) == 2
+    patch_weight = float(sys.argv[1])  # > 0: iBOT's step, masks sharded with the crops
     model = dino_step.DinoModel(vit.ViTConfig(depth=2, dim=48, num_heads=3, mlp_dim=96, pos_grid=4),
-                                dino_head.DINOHeadConfig(in_dim=48, out_dim=64, hidden_dim=32, bottleneck_dim=16), 0.1)
+                                dino_head.DINOHeadConfig(in_dim=48, out_dim=64, hidden_dim=32, bottleneck_dim=16), 0.1,
+                                patch_weight)
     params = dino_step.init_params(jax.random.key(0), model)
     rng = np.random.default_rng(0)
     out = {}
@@ -236,28 +238,34 @@ TWO_DEVICES = textwrap.dedent("""
             hyper = dino_step.hyper_arrays({"lr": 1e-3, "weight_decay": 0.04, "momentum": 0.996,
                                             "teacher_temp": 0.04, "freeze_last_layer": it == 0},
                                            jax.random.fold_in(jax.random.key(1), it))
-            batch = place.batch(g, l)
-            state, m = step(state, *batch, hyper)
+            masks = rng.random((4, 2, 4, 4)) < 0.4
+            batch = place.batch(g, l, masks) if patch_weight else place.batch(g, l)
+            state, m = step(state, *batch[:2], hyper, *batch[2:])
             losses.append(float(m["loss"]))
         host = jax.device_get(state)
-        out[name] = {"losses": losses, "student": float(sum(np.sum(x) for x in jax.tree.leaves(host["student"]))),
-                     "teacher": float(sum(np.sum(x) for x in jax.tree.leaves(host["teacher"]))),
-                     "center": np.asarray(host["center"]).ravel().tolist(),
+        flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)]).tolist()  # noqa: E731
+        out[name] = {"losses": losses, "student": flat(host["student"]), "teacher": flat(host["teacher"]),
+                     "center": np.asarray(host.get("center_patch", host["center"])).ravel().tolist(),
                      "devices": len(batch[0].sharding.device_set)}
     json.dump(out, sys.stdout)
 """)
 
 
-def test_two_fake_devices_equal_one():
+@pytest.mark.parametrize("patch_weight", [0.0, 1.0], ids=["dino", "ibot"])
+def test_two_fake_devices_equal_one(patch_weight):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True, text=True,
-                          cwd=Path(__file__).resolve().parents[1], timeout=300)
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(patch_weight)], env=env, capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout)
     one, two = out["one"], out["two"]
     assert one["devices"] == 1 and two["devices"] == 2  # really sharded over both devices
     np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-6)
     np.testing.assert_allclose(two["center"], one["center"], rtol=1e-5, atol=1e-8)
-    assert two["student"] == pytest.approx(one["student"], rel=1e-6)
-    assert two["teacher"] == pytest.approx(one["teacher"], rel=1e-6)
-    PARITY["dino step: 2 devices vs 1, loss rel"] = max(abs(a - b) / b for a, b in zip(two["losses"], one["losses"]))
+    # The gradients' all-reduce sums in another order. Where a true gradient is 0 (the key bias), float noise
+    # drives Adam's first steps by up to ~lr each, in either framework and so in either layout; the rest must agree.
+    for part in ("student", "teacher"):
+        diff = np.abs(np.asarray(two[part]) - np.asarray(one[part]))
+        assert np.mean(diff < 1e-6) > 0.99 and diff.max() < 2 * 2e-3, (part, diff.max())
+    name = "ibot" if patch_weight else "dino"
+    PARITY[f"{name} step: 2 devices vs 1, loss rel"] = max(abs(a - b) / b for a, b in zip(two["losses"], one["losses"]))
