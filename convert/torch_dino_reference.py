@@ -126,17 +126,17 @@ def cancel_gradients_last_layer(epoch, model, freeze_last_layer):
             p.grad = None
 
 
-def dino_step(student, teacher, loss_fn, optimizer, crops, epoch, lr, wd, momentum, clip_grad=3.0,
-              freeze_last_layer=1, grads: dict | None = None) -> float:
-    """One iteration of train_one_epoch (fp32, one process); returns the loss. `grads`: filled with a copy of
-    every clipped gradient {name: array} (what the parity test conditions on)."""
+def set_schedule(optimizer, lr, wd):
+    """The iteration's lr on every group, its weight decay on the first (the only regularized one)."""
     for i, group in enumerate(optimizer.param_groups):
         group["lr"] = lr
-        if i == 0:  # only the first group is regularized
+        if i == 0:
             group["weight_decay"] = wd
-    teacher_output = teacher(crops[:2])
-    student_output = student(crops)
-    loss = loss_fn(student_output, teacher_output, epoch)
+
+
+def student_update(student, optimizer, loss, epoch, clip_grad, freeze_last_layer, grads: dict | None):
+    """Backward, per-tensor clipping, the last layer's gradients dropped while frozen, the AdamW step; `grads`
+    gets a copy of every clipped gradient."""
     optimizer.zero_grad()
     loss.backward()
     if clip_grad:
@@ -145,6 +145,17 @@ def dino_step(student, teacher, loss_fn, optimizer, crops, epoch, lr, wd, moment
         grads.update({n: p.grad.detach().numpy().copy() for n, p in student.named_parameters() if p.grad is not None})
     cancel_gradients_last_layer(epoch, student, freeze_last_layer)
     optimizer.step()
+
+
+def dino_step(student, teacher, loss_fn, optimizer, crops, epoch, lr, wd, momentum, clip_grad=3.0,
+              freeze_last_layer=1, grads: dict | None = None) -> float:
+    """One iteration of train_one_epoch (fp32, one process); returns the loss. `grads`: filled with a copy of
+    every clipped gradient {name: array} (what the parity test conditions on)."""
+    set_schedule(optimizer, lr, wd)
+    teacher_output = teacher(crops[:2])
+    student_output = student(crops)
+    loss = loss_fn(student_output, teacher_output, epoch)
+    student_update(student, optimizer, loss, epoch, clip_grad, freeze_last_layer, grads)
     with torch.no_grad():
         for param_q, param_k in zip(student.parameters(), teacher.parameters()):
             param_k.data.mul_(momentum).add_((1 - momentum) * param_q.detach().data)
@@ -261,22 +272,12 @@ class IBOTLoss(nn.Module):
 def ibot_step(student, teacher, loss_fn, optimizer, crops, masks, epoch, lr, wd, momentum, clip_grad=3.0,
               freeze_last_layer=1, grads: dict | None = None) -> tuple[float, float, float]:
     """One iteration of main_ibot.py train_one_epoch (fp32, one process): (loss, CLS term, patch term)."""
-    for i, group in enumerate(optimizer.param_groups):
-        group["lr"] = lr
-        if i == 0:
-            group["weight_decay"] = wd
+    set_schedule(optimizer, lr, wd)
     teacher_output = teacher(crops[:2])
     student_output = student(crops[:2], masks)
     local_cls = student.local_cls(crops[2:]) if len(crops) > 2 else None
     loss, cls, patch = loss_fn(student_output, teacher_output, local_cls, masks, epoch)
-    optimizer.zero_grad()
-    loss.backward()
-    if clip_grad:
-        clip_gradients(student, clip_grad)
-    if grads is not None:
-        grads.update({n: p.grad.detach().numpy().copy() for n, p in student.named_parameters() if p.grad is not None})
-    cancel_gradients_last_layer(epoch, student, freeze_last_layer)
-    optimizer.step()
+    student_update(student, optimizer, loss, epoch, clip_grad, freeze_last_layer, grads)
     teacher_params = dict(teacher.named_parameters())
     with torch.no_grad():  # the EMA over the names both have: not the student's masked_embed
         for name, param_q in student.named_parameters():
