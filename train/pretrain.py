@@ -115,7 +115,7 @@ def iterations_per_epoch(cfg, n_frames: int) -> int:
     return size // cfg.batch_size
 
 
-def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig, patch: int = 8):
+def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig, patch: int):
     """The epoch's batches (global (B, 2, G, G, 3), local (B, L, l, l, 3)[, masks (B, 2, G/8, G/8) with the patch
     loss]): frames in the order permutation(seed, epoch) (DINO's shuffled sampler, drop_last), crops and masks from
     sample_rng(seed, epoch, k)."""
@@ -207,7 +207,8 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
                     losses.append(m)
                     bar.update(1)
                 bar.close()
-                means = {k: float(np.mean([x[k] for x in jax.device_get(losses)])) for k in losses[0]}
+                host = jax.device_get(losses)  # [{"loss"[, "cls_loss", "patch_loss"]}] of every step
+                means = {k: float(np.mean([x[k] for x in host])) for k in host[0]}
                 loss = means["loss"]
                 seconds = time.perf_counter() - t0
                 last = sched.at(epoch * niter + niter - 1)

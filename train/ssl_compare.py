@@ -126,6 +126,12 @@ def head_on(run_dir: Path, split, resolution: int, loader) -> dict:
     return {k: scores[k] for k in SCORES}
 
 
+def _delta(entry: dict) -> dict:
+    """ssl - random of mIoU and mAcc for both probes of `entry` ({"random": {"head", "knn"}, "ssl": ...})."""
+    return {part: {k: entry["ssl"][part][k] - entry["random"][part][k] for k in ("miou", "macc")}
+            for part in ("head", "knn")}
+
+
 def _entry(result: dict) -> dict:
     return {k: result[k] for k in (*SCORES, "train_patches", "seconds") if k in result}
 
@@ -204,13 +210,10 @@ def main(argv=None) -> int:
                             "knn": _entry(knn[name])}
             if extra:
                 report[name]["eval_data"] = {"head": head_extra[name], "knn": _entry(knn_extra[name])}
-        report["delta"] = {part: {k: report["ssl"][part][k] - report["random"][part][k] for k in ("miou", "macc")}
-                           for part in ("head", "knn")}
+        report["delta"] = _delta(report)
         if extra:
             report["eval_data"] = {"data": str(args.eval_data), "splits": extra.name, "images": len(extra)}
-            report["delta"]["eval_data"] = {part: {k: report["ssl"]["eval_data"][part][k]
-                                                   - report["random"]["eval_data"][part][k] for k in ("miou", "macc")}
-                                            for part in ("head", "knn")}
+            report["delta"]["eval_data"] = _delta({name: report[name]["eval_data"] for name in NAMES})
         knn_probe.write_json(args.json, report, MODULE, argv, inputs)
     except (ValueError, store.CheckpointFormatError) as e:  # CompareError, ConfigError, DatasetError, ProbeError
         print(f"ssl_compare: error: {e}", file=sys.stderr)
