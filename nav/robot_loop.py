@@ -9,6 +9,10 @@ Every tick: take the newest frame, run the policy (one compiled call), send (v, 
 (0, 0) is also the last command sent, whatever ends the loop: end of input, Ctrl-C (SIGINT), SIGTERM, a
 source lost for good (SourceLost: stats["lost"] says why) or an error. Per-frame latency (frame in -> command
 ready) is recorded.
+
+While it runs (in the main thread) the loop owns SIGINT and SIGTERM: both end it, even when the process was
+started with SIGINT ignored (a background job of a non-interactive shell is), so `kill -INT` stops the wheels
+however the loop was launched. The caller's handlers come back when it returns.
 """
 
 from __future__ import annotations
@@ -20,7 +24,10 @@ import time
 from nav.frame_sources import SourceLost, check_frame
 
 
-def _sigterm_as_interrupt(signum, frame):
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _signal_as_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
@@ -34,11 +41,12 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
     frame_timeout = period if frame_timeout is None else frame_timeout
     stats = {"frames": 0, "stops": {}, "latencies_s": [], "reason": "end of input"}
     expected_shape, stopped_for = None, None
-    previous = signal.getsignal(signal.SIGTERM)
+    previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
     try:
-        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-    except ValueError:  # not the main thread: SIGTERM handling stays the caller's
-        previous = None
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, _signal_as_interrupt)
+    except ValueError:  # not the main thread: signal handling stays the caller's
+        previous = {}
     next_tick = time.monotonic()
 
     def stop(reason):
@@ -92,8 +100,9 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
         log(f"stop: {e}")
     finally:
         wheels.send(0.0, 0.0)  # always the last command
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            if handler is not None:  # None: set outside Python, nothing to put back
+                signal.signal(sig, handler)
     return stats
 
 

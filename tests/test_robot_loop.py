@@ -101,8 +101,11 @@ def test_model_errors_stop_the_wheels():
                         "stop: model error: non-finite command (nan, 0.0)"]
 
 
-def test_ctrl_c_sends_zero_last(tmp_path):
-    """A real process on an endless source; SIGINT must leave (0, 0) as the final command."""
+@pytest.mark.parametrize("sigint_at_start", [signal.SIG_DFL, signal.SIG_IGN], ids=["default", "ignored"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_signal_sends_zero_last(tmp_path, sig, sigint_at_start):
+    """A real process on an endless source; SIGINT or SIGTERM must leave (0, 0) as the final command, also
+    when the process started with SIGINT ignored (as a background job of a non-interactive shell does)."""
     log = tmp_path / "commands.txt"
     script = textwrap.dedent(f"""
         import numpy as np, sys
@@ -119,11 +122,29 @@ def test_ctrl_c_sends_zero_last(tmp_path):
         print(stats["reason"], flush=True)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, sigint_at_start))
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, _ = proc.communicate(timeout=10)
     assert proc.returncode == 0 and out.splitlines()[-2:] == ["stop: interrupted", "interrupted"]
     lines = log.read_text().splitlines()
     assert len(lines) > 5 and lines[-1] == "0.0 0.0" and lines[-2] == "0.2 1.0"
+
+
+def test_the_callers_signal_handlers_come_back():
+    def mine(signum, frame):
+        pass
+    saved = {sig: signal.getsignal(sig) for sig in robot_loop.STOP_SIGNALS}
+    try:
+        signal.signal(signal.SIGINT, mine)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        seen = []
+        robot_loop.run_loop(Script([frame()] * 2), Wheels(), lambda f: seen.append(
+            [signal.getsignal(s) for s in robot_loop.STOP_SIGNALS]) or (0.1, 0.0, {}), rate_hz=1000, log=lambda m: None)
+        assert seen and all(h == [robot_loop._signal_as_interrupt] * 2 for h in seen)  # the loop's while it runs
+        assert signal.getsignal(signal.SIGINT) is mine and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
