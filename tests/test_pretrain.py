@@ -148,16 +148,20 @@ def test_an_existing_run_needs_resume(uninterrupted, capsys):
                                                     "--init", str(out / "backbone"), "--blocks", "2"])
 
 
-def test_colour_flags_reach_the_crops_and_are_checked(capsys, tmp_path):
+def test_colour_and_blur_flags_reach_the_crops_and_are_checked(capsys, tmp_path):
     args = pretrain_config.parser(pretrain.__doc__).parse_args(
         ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu", "--out", str(tmp_path / "r"), "--hue", "0",
-         "--p-grayscale", "0", "--p-solarize", "0.5", "--saturation", "0.3", "--p-jitter", "0.7"])
+         "--p-grayscale", "0", "--p-solarize", "0.5", "--saturation", "0.3", "--p-jitter", "0.7",
+         "--p-blur-first", "0.25", "--p-blur-second", "0", "--p-blur-local", "0.75"])
     crops = pretrain.multicrop_config(pretrain_config.resolve(args))
     assert (crops.jitter, crops.p_grayscale, crops.p_solarize, crops.p_jitter) == ((0.4, 0.4, 0.3, 0.0), 0.0, 0.5, 0.7)
+    assert crops.blur == (0.25, 0.0, 0.75)
     default = pretrain.multicrop_config(pretrain_config.PretrainConfig(frames="x", init="random"))
     assert default == multicrop.MultiCropConfig()  # DINO's own augmentation unless told otherwise
     base = ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu"]
     assert "--hue must be in [0, 0.5], got 0.7" in _refused(capsys, [*base, "--out", str(tmp_path / "h"), "--hue", "0.7"])
+    assert "--p-blur-local must be in [0, 1], got 1.5" in _refused(capsys, [*base, "--out", str(tmp_path / "b"),
+                                                                             "--p-blur-local", "1.5"])
     assert "--p-grayscale must be in [0, 1], got 1.5" in _refused(capsys, [*base, "--out", str(tmp_path / "g"),
                                                                          "--p-grayscale", "1.5"])
     assert "--brightness must be >= 0, got -0.1" in _refused(capsys, [*base, "--out", str(tmp_path / "b"),
@@ -233,7 +237,7 @@ def test_runs_from_before_the_patch_loss_resume_as_dino(tmp_path, capsys):
         del saved[name]
     (tmp_path / "config.json").write_text(json.dumps(saved))
     old = pretrain_config.read(tmp_path / "config.json")
-    assert old == cfg and old.patch_loss_weight == 0
+    assert old == cfg and old.patch_loss_weight == 0 and pretrain.multicrop_config(old).blur == (1.0, 0.1, 0.5)
     base = ["--frames", str(FRAMES), "--init", "random", "--preset", "cpu"]
     assert "--mask-ratio must satisfy 0 < MIN <= MAX < 1, got 0.6 0.2" in _refused(
         capsys, [*base, "--out", str(tmp_path / "m"), "--mask-ratio", "0.6", "0.2"])

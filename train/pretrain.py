@@ -67,7 +67,8 @@ def multicrop_config(cfg) -> multicrop.MultiCropConfig:
                                      global_crops_scale=tuple(cfg.global_crops_scale),
                                      local_crops_scale=tuple(cfg.local_crops_scale), p_jitter=cfg.p_jitter,
                                      jitter=(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue),
-                                     p_grayscale=cfg.p_grayscale, p_solarize=cfg.p_solarize)
+                                     p_grayscale=cfg.p_grayscale, p_solarize=cfg.p_solarize,
+                                     blur=(cfg.p_blur_first, cfg.p_blur_second, cfg.p_blur_local))
 
 
 def initial_backbone(cfg) -> tuple[dict | None, vit.ViTConfig, str]:

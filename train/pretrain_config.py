@@ -63,6 +63,9 @@ class PretrainConfig:
     hue: float = _s(0.1, help="colour jitter hue strength (turns, <= 0.5)")
     p_grayscale: float = _s(0.2, help="probability of grayscale per view")
     p_solarize: float = _s(0.2, help="probability of solarisation of the second global view")
+    p_blur_first: float = _s(1.0, help="probability of Gaussian blur of the first global view")
+    p_blur_second: float = _s(0.1, help="probability of Gaussian blur of the second global view")
+    p_blur_local: float = _s(0.5, help="probability of Gaussian blur per local view")
     # iBOT's masked patch prediction (bytedance/ibot): the dense objective DINO's CLS loss lacks
     patch_loss_weight: float = _s(0.0, help="weight of iBOT's masked patch loss (iBOT: 1.0); 0: DINO alone")
     mask_prob: float = _s(0.5, help="share of global crops masked for the patch loss")
@@ -79,7 +82,7 @@ class PretrainConfig:
 FIELDS = {f.name: f for f in dataclasses.fields(PretrainConfig)}
 REQUIRED = tuple(n for n, f in FIELDS.items() if f.default is dataclasses.MISSING)
 # fields added after runs were made: a config.json without them resumes with their defaults (the old behaviour)
-ADDED_FIELDS = ("patch_loss_weight", "mask_prob", "mask_ratio")
+ADDED_FIELDS = ("patch_loss_weight", "mask_prob", "mask_ratio", "p_blur_first", "p_blur_second", "p_blur_local")
 RESUMABLE = tuple(n for n, f in FIELDS.items() if f.metadata["resumable"])
 # cpu: a 3-block ViT-S/8 on 64 px global and 32 px local crops with a small head: ~1 s a step of 16 images on a
 # 2-core CPU. Every field stays a flag: e.g. --epochs 30 for a longer run.
@@ -145,7 +148,8 @@ def check(cfg: PretrainConfig) -> None:
                           f"--epochs {cfg.epochs}")
     if cfg.patch_loss_weight < 0:
         raise ConfigError(f"--patch-loss-weight must be >= 0, got {cfg.patch_loss_weight}")
-    for name in ("p_jitter", "p_grayscale", "p_solarize", "mask_prob"):
+    for name in ("p_jitter", "p_grayscale", "p_solarize", "p_blur_first", "p_blur_second", "p_blur_local",
+                 "mask_prob"):
         if not 0 <= getattr(cfg, name) <= 1:
             raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
     for name in ("brightness", "contrast", "saturation"):
