@@ -15,6 +15,7 @@ main_dino.py is a flag with its default (train/pretrain_config.py); --preset cpu
 (train/dino_step.py) updates student, teacher and centre; the batch is sharded over all devices; --bf16 runs the
 matmuls in bf16. An epoch is one pass over --epoch-size frames (all by default) in an order and with crops that
 depend only on (seed, epoch), so --resume after a kill ends with exactly the weights of an uninterrupted run.
+--p-blur-first, --p-blur-second, --p-blur-local: DINO's blur probabilities per view (1.0, 0.1, 0.5).
 --patch-loss-weight > 0 adds iBOT's masked patch self-distillation (train/patch_loss.py; block masks of
 train/patch_masks.py on --mask-prob of the global crops): a loss on every patch token, not only on the CLS token.
 
