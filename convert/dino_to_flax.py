@@ -27,7 +27,7 @@ import jax
 from convert import checkpoint_reader, dino_names, resnet_names
 from vitjax import param_tree, resnet, store, vit
 from vitjax.atomic_dir import OutputRefused, check_output
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 
 
 class ConversionError(ValueError):

@@ -27,7 +27,7 @@ import numpy as np
 from convert import checkpoint_reader, dino_names
 from vitjax import dino_head, dino_model, param_tree, store
 from vitjax.atomic_dir import OutputRefused, atomic_file
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 
 MARK = {"writer": "convert.flax_to_dino"}  # the checkpoint's "vitjax" entry: what --overwrite may replace
 

@@ -8,7 +8,7 @@ blocks; both models then run the same random image (float32, CPU) and the report
 of the tokens after the final norm and of the last block's attention, per depth and input size, plus the
 position-embedding resize (vitjax.pos_embed) against torch's own bicubic F.interpolate. tests/test_vit.py and
 tests/test_pos_embed.py assert the same measurements against BOUNDS. Exit code 1 when a difference exceeds its
-bound. The JSON starts with the run record (command, commit, machine, date: vitjax/run_record.py).
+bound. The JSON starts with the run record (command, commit, machine, date: cli/run_record.py).
 """
 
 from __future__ import annotations
@@ -27,8 +27,9 @@ import torch
 
 from convert import dino_to_flax
 from convert.torch_reference import random_reference
-from vitjax import pos_embed, run_record, vit
-from vitjax.cli_exit import EXIT_REFUSED
+from vitjax import pos_embed, vit
+from cli import run_record
+from cli.exit_codes import EXIT_REFUSED
 
 SIZES = ((224, 224), (240, 240), (480, 480), (240, 320))
 DEPTHS = (1, 3, 12)

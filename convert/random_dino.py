@@ -30,7 +30,7 @@ from convert import dino_names
 from convert.checkpoint_reader import NEEDS_TORCH
 from vitjax import vit
 from vitjax.atomic_dir import OutputRefused, atomic_file
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 
 MARK = ("vitjax", "convert.random_dino")  # key, value in state_dict._metadata[""]
 

@@ -1,5 +1,5 @@
 """A PyTorch DINO training step written from the facts of facebookresearch/dino (main_dino.py, utils.py,
-vision_transformer.py): the ground truth train/dino_step.py must match.
+vision_transformer.py): the ground truth train/pretrain/dino_step.py must match.
 
     student = MultiCrop(VisionTransformer(...), DINOHead(...))   teacher = the same, loaded from the student
     loss = DINOLoss(out_dim, n_crops, ...)                       optimizer = AdamW(params_groups(student))

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Set up what the Duckiebot link (nav/duckiebot.py) needs outside pip, idempotently: the Debian package
+# Set up what the Duckiebot link (nav/robot/duckiebot.py) needs outside pip, idempotently: the Debian package
 # libturbojpeg0, which PyTurboJPEG (duckietown-sdk's camera JPEG decoder) loads at import. As root, like
 # sim/setup.sh (apt-get; `apt-get update` only if the install fails without it). The Python side is the extra:
 #   .venv/bin/pip install -e '.[robot]'

@@ -7,7 +7,7 @@
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --calibration kinematics/vitbot.yaml
 
 With the simulator the commands drive the simulated Duckiebot; with `duckiebot:NAME` the robot's camera is the
-source and its wheels take the commands through dt-core's kinematics (nav/duckiebot.py, nav/kinematics.py;
+source and its wheels take the commands through dt-core's kinematics (nav/robot/duckiebot.py, nav/robot/kinematics.py;
 `--commands` also logs them); otherwise they are written as JSON lines (`--commands`, default stdout).
 Fail-safes (no frame within a period, a bad frame, a model error, a dropped robot connection) send (0, 0) and
 say why; Ctrl-C or SIGTERM sends (0, 0) last. A robot unreachable for --reconnect-timeout s ends the run with
@@ -20,7 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from nav import duckiebot_cli  # light: the SDK loads only when a robot is the source
+from nav.robot import duckiebot_flags  # light: the SDK loads only when a robot is the source
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
 
 
@@ -39,14 +39,17 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
     parser.add_argument("--commands", type=Path, default=None, help="JSON-lines command log (no simulator)")
-    duckiebot_cli.add_arguments(parser)
+    duckiebot_flags.add_arguments(parser)
     args = parser.parse_args(argv)
 
     import vitjax  # imported after parsing, so that --help and usage errors stay quick
-    from nav import frame_sources, overlay, policy, robot_loop
+    from nav.robot import frame_sources
+    from nav.robot import overlay
+    from nav.robot import policy
+    from nav.robot import loop as robot_loop
     from sim.client import SimError
-    from vitjax.cli_exit import EXIT_REFUSED
-    from vitjax.output_path import check_writable
+    from cli.exit_codes import EXIT_REFUSED
+    from cli.output_path import check_writable
 
     log = lambda msg: print(f"nav.run: {msg}", file=sys.stderr, flush=True)
     try:
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=driving_dtype(args.compute_dtype))
         if args.source.startswith("duckiebot:"):
-            source = duckiebot_cli.open_link(args.source, args, log)
+            source = duckiebot_flags.open_link(args.source, args, log)
         else:
             source = frame_sources.open_source(args.source)
     except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config or output path

@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vitjax import attention_maps, preprocess, store, vit
-from vitjax.cli_exit import EXIT_REFUSED
-from vitjax.output_path import check_writable
+from cli.exit_codes import EXIT_REFUSED
+from cli.output_path import check_writable
 from vitjax.resolution import check_resolution
 
 

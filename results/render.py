@@ -12,9 +12,9 @@ the README is left as written. Blocks and their sources:
     bench-notes  the same, results/bf16_agreement.json        python -m train.evaluate ... --compute-dtype bfloat16
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
-    ssl          results/ssl_vs_random.json  python -m train.ssl_compare --ssl RUN/backbone ... --json
+    ssl          results/ssl_vs_random.json  python -m train.pretrain.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
-    profile      results/profile_step.json   python -m nav.profile_step ... --json results/profile_step.json
+    profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -228,7 +228,7 @@ def _method(p: dict) -> str:
 
 
 def ssl(results: Path) -> str:
-    """The self-supervised backbone against a random one (train.ssl_compare), with what pretrained it."""
+    """The self-supervised backbone against a random one (train.pretrain.ssl_compare), with what pretrained it."""
     rec = load(results, "ssl_vs_random.json")
     pre, st = rec.get("pretraining") or {}, rec["settings"]
     lines = []
@@ -296,12 +296,12 @@ PROFILE_PARTS = (("patch_embed", "patch embedding"), ("dense", "qkv, proj, fc1, 
 
 
 def profile(results: Path) -> str:
-    """Where one nav.step's time goes (nav.profile_step): each part's share, the matmuls' share and rate."""
+    """Where one nav.step's time goes (nav.bench.profile_step): each part's share, the matmuls' share and rate."""
     rec = load(results, "profile_step.json")
     rows = rec["rows"]
     dtypes = sorted({r["compute_dtype"] for r in rows})
     lines = [f"One `nav.step` ({', '.join(dtypes)}, attention blocks of {rows[0]['attention_chunk']} queries) timed "
-             f"whole and in parts (`nav.profile_step`, {rec['rounds']} rounds of {rec['reps']} calls of every part and "
+             f"whole and in parts (`nav.bench.profile_step`, {rec['rounds']} rounds of {rec['reps']} calls of every part and "
              f"of the whole; medians) on a "
              f"{describe(rec['machine'])}; each part's share of the whole step:", "",
              "| model | input | step ms | " + " | ".join(name for _, name in PROFILE_PARTS)

@@ -127,7 +127,7 @@ class SimClient:
 
     def top_down(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """The whole map from straight above, (height, width, 3) RGB (default 800x600; keep 4:3 so that
-        nav/trajectory_plot.world_to_pixel holds: the map fits half the image height)."""
+        nav/closedloop/trajectory_plot.world_to_pixel holds: the map fits half the image height)."""
         size = {} if width is None else {"width": int(width), "height": int(height or width * 3 // 4)}
         return self._call("top_down", **size)[1]["frame"]
 

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nav import bench, bench_models
+from nav.bench import cli as bench
+from nav.bench import models as bench_models
 from vitjax import controller
 from vitjax.classes import CLASS_ID, CLASS_NAMES
 

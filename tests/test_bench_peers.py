@@ -1,4 +1,4 @@
-"""The benchmark's deployment peers (nav/bench_peers.py): each runs the reference network exactly, and the tiny
+"""The benchmark's deployment peers (nav/bench/peers.py): each runs the reference network exactly, and the tiny
 benchmark with --peers times them beside vitjax with paired ratios and their versions in the JSON."""
 
 import json
@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nav import bench, bench_models, bench_peers
+from nav.bench import cli as bench
+from nav.bench import models as bench_models
+from nav.bench import peers as bench_peers
 
 ROOT = Path(__file__).resolve().parents[1]
 # Skipped with the reason where the `bench` extra is not installed (CI installs it: the README's test command).

@@ -1,5 +1,5 @@
 """Shared constants have one definition each: the resolution rule (vitjax.resolution), the refusal exit code
-(vitjax.cli_exit), the classes (vitjax.classes) and the ImageNet normalisation (vitjax.preprocess)."""
+(cli.exit_codes), the classes (vitjax.classes) and the ImageNet normalisation (vitjax.preprocess)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vitjax import cli_exit, preprocess, resolution, vit
+from vitjax import preprocess, resolution, vit
+from cli import exit_codes as cli_exit
 from vitjax.classes import CLASS_NAMES, IGNORE_COLOUR, voc_colormap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ def _sources():
 
 
 @pytest.mark.parametrize("pattern, home", [
-    (r"^EXIT_REFUSED\s*=", "vitjax/cli_exit.py"),
+    (r"^EXIT_REFUSED\s*=", "cli/exit_codes.py"),
     (r"0\.485\s*,\s*0\.456|0\.229\s*,\s*0\.224", "vitjax/preprocess.py"),
     # The class list (sim/labelpass.py keeps a checked copy: tests/test_sim_bridge.py).
     (r"[\"']_background_[\"']\s*,\s*[\"']yellow-lane[\"']", ("vitjax/classes.py", "sim/labelpass.py")),

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 from conftest import PARITY
 
-from train import dino_loss, dino_schedules, dino_step
+from train.pretrain import dino_loss
+from train.pretrain import schedules as dino_schedules
+from train.pretrain import dino_step
 from vitjax import dino_head, preprocess, vit
 
 VIT = vit.ViTConfig(depth=1, dim=48, num_heads=3, mlp_dim=96, pos_grid=4)  # 32 px global crops = the 4x4 grid
@@ -216,7 +218,7 @@ def test_bf16_step_stays_close_to_float32():
 TWO_DEVICES = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
-    from train import dino_step
+    from train.pretrain import dino_step
     from train.steps import Placement
     from vitjax import dino_head, vit
     assert len(jax.devices()) == 2

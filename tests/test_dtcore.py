@@ -1,4 +1,4 @@
-"""dt-core's lane follower (nav/dtcore/): ground projection, line detector, lane filter, PI controller, policy.
+"""dt-core's lane follower (nav/closedloop/dtcore/): ground projection, line detector, lane filter, PI controller, policy.
 
 Run from the repo root:  .venv/bin/python -m pytest -q tests/test_dtcore.py
 Expected values are worked out by hand from the camera geometry and dt-core's formulas (written next to each).
@@ -16,11 +16,11 @@ import cv2
 import numpy as np
 import pytest
 
-from nav.dtcore import ground_projection as gpj
-from nav.dtcore import lane_controller as lc
-from nav.dtcore import lane_filter as lf
-from nav.dtcore import line_detector as ld
-from nav.dtcore.policy import DtCorePolicy
+from nav.closedloop.dtcore import ground_projection as gpj
+from nav.closedloop.dtcore import lane_controller as lc
+from nav.closedloop.dtcore import lane_filter as lf
+from nav.closedloop.dtcore import line_detector as ld
+from nav.closedloop.dtcore.policy import DtCorePolicy
 from sim import client as simclient
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
@@ -107,7 +107,7 @@ def lines_image(width=160, height=120):
 
 
 def test_colour_ranges_are_dt_cores_and_the_hsv_baselines():
-    from nav.hsv_baseline import RANGES
+    from nav.closedloop.hsv_baseline import RANGES
 
     assert ld.COLORS["WHITE"] == [RANGES["dt-core"]["white-lane"]]
     assert ld.COLORS["YELLOW"] == [RANGES["dt-core"]["yellow-lane"]]
@@ -331,7 +331,7 @@ def test_lane_filter_measures_the_robots_offset_in_the_simulator(sim):
     (votes of three poses 0.3 m apart, no motion in between): the estimate is the offset (d > 0 = left) to
     within a cell, heading straight. dt-core's lane centre (midway between the inner edges of the lines, lane
     0.23 m wide) is within a centimetre of the painted one here. Measured: d -0.04, 0.00, +0.04; phi -0.05."""
-    from nav import evaluate as ev
+    from nav.closedloop import harness as ev
 
     track = ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml")
     s0 = ev._first_straight(track)
@@ -350,7 +350,7 @@ def test_lane_filter_measures_the_robots_offset_in_the_simulator(sim):
 def test_closed_loop_smoke(sim):
     """Ten simulated seconds from the start straight (300 frames at 160x120): finite commands every frame,
     one frame of hold, progress along the loop, no major infraction."""
-    from nav import evaluate as ev
+    from nav.closedloop import harness as ev
 
     result = ev.evaluate(DtCorePolicy(), "lane", outer=1, inner=0, sim=sim, max_seconds=10.0)
     (run,) = result["runs"]

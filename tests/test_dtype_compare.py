@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from train import dtype_compare, run, synthetic_voc
-from vitjax import run_record
+from train import dtype_compare, run
+from train.datasets import synthetic_voc
+from cli import run_record
 
 TINY = ["--blocks", "1", "--resolution", "32", "--epochs-head", "1", "--epochs-finetune", "1", "--epoch-size", "4",
         "--batch-size", "2", "--workers", "1"]

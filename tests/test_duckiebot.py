@@ -1,4 +1,4 @@
-"""`nav.run --source duckiebot:NAME` against a robot stand-in on 127.0.0.1 (nav/robot_standin.py, a DTPS server
+"""`nav.run --source duckiebot:NAME` against a robot stand-in on 127.0.0.1 (nav/robot/standin.py, a DTPS server
 with a DB21J's topics): wheels at the loop rate equal to the kinematics of the commands, and every fail-safe with
 a real wheel channel: camera stall, bad frame, dropped connection (reconnect), robot gone (exit), SIGINT.
 
@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import pytest
 
-from nav.kinematics import Kinematics
+from nav.robot.kinematics import Kinematics
 from vitjax import heads, segmenter, vit
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,12 +82,12 @@ class Lines:
 
 
 class StandIn:
-    """nav.robot_standin in its own process; `record` is the JSON-lines file of wheel messages it received."""
+    """nav.robot.standin in its own process; `record` is the JSON-lines file of wheel messages it received."""
 
     def __init__(self, port: int, record: Path):
         self.record = record
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nav.robot_standin", "--name", NAME, "--port", str(port),
+            [sys.executable, "-m", "nav.robot.standin", "--name", NAME, "--port", str(port),
              "--record", str(record), "--max-seconds", "120"], cwd=ROOT, stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.out = Lines(self.proc.stdout)
@@ -280,13 +280,13 @@ def test_the_robot_source_needs_a_name(model_dir, capsys):
 
 
 def test_the_latency_measurement_runs(model_dir, tmp_path):
-    """`python -m nav.robot_latency` (the README's measurement) end to end, briefly, with the small model."""
+    """`python -m nav.bench.robot_latency` (the README's measurement) end to end, briefly, with the small model."""
     out = tmp_path / "latency.json"
-    proc = subprocess.run([sys.executable, "-m", "nav.robot_latency", "--run", str(model_dir), "--resolution",
+    proc = subprocess.run([sys.executable, "-m", "nav.bench.robot_latency", "--run", str(model_dir), "--resolution",
                            "32", "--seconds", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True,
                           timeout=180)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     result = json.loads(out.read_text())
-    assert result["command"].startswith("python -m nav.robot_latency") and result["exit_code"] == 0
+    assert result["command"].startswith("python -m nav.bench.robot_latency") and result["exit_code"] == 0
     assert result["last_message_zero"] and result["commands"] > 5
     assert 0 < result["latency_ms"]["median"] < 1000 and all(v is not None for v in result["stop_ms"].values())

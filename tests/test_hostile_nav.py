@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from nav import bench, evaluate as nav_evaluate, run as nav_run, show_attention
+from nav import evaluate as nav_evaluate, run as nav_run, show_attention
+from nav.bench import cli as bench
 from train import evaluate as train_evaluate
 from vitjax import heads, nav, segmenter, vit
 

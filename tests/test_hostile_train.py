@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train import synthetic_voc
+from train.datasets import synthetic_voc
 
 ROOT = Path(__file__).resolve().parents[1]
 # --preset cpu with every size shrunk: 4 steps per epoch, 2 + 2 epochs, 16 steps in all (head 0-7, finetune 8-15)

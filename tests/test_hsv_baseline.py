@@ -1,4 +1,4 @@
-"""The HSV line-detection baseline (nav/hsv_baseline.py): masks, patch class map, steering, simulator frames.
+"""The HSV line-detection baseline (nav/closedloop/hsv_baseline.py): masks, patch class map, steering, simulator frames.
 
 Run from the repo root:  /work/venv/bin/python -m pytest -q tests/test_hsv_baseline.py
 The simulator tests need the simulator venv (`bash sim/setup.sh`); without it they skip, saying so.
@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nav import hsv_baseline as hb
+from nav.closedloop import hsv_baseline as hb
 from sim import client as simclient
 
 needs_sim = pytest.mark.skipif(not simclient.available(),

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from conftest import PARITY
 
-from train import dino_step, patch_loss, patch_masks
+from train.pretrain import dino_step
+from train.pretrain import patch_loss
+from train.pretrain import patch_masks
 from vitjax import dino_head, preprocess, vit
 
 VIT = vit.ViTConfig(depth=1, dim=48, num_heads=3, mlp_dim=96, pos_grid=4)  # 32 px global crops = the 4x4 grid

@@ -1,4 +1,4 @@
-"""Lane geometry, infraction detection and lap counting (nav/infractions.py) on synthetic trajectories.
+"""Lane geometry, infraction detection and lap counting (nav/closedloop/infractions.py) on synthetic trajectories.
 
 Run from the repo root:  /work/venv/bin/python -m pytest -q tests/test_infractions.py   (no simulator needed)
 """
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from nav import infractions as inf
+from nav.closedloop import infractions as inf
 
 T = 0.585
 LOOP = "sim/maps/vitjax_loop.yaml"

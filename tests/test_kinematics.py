@@ -2,7 +2,7 @@
 
 import pytest
 
-from nav.kinematics import CalibrationError, Kinematics
+from nav.robot.kinematics import CalibrationError, Kinematics
 
 # Defaults: radius * k = 0.0318 * 27 = 0.8586 rad/s of wheel per unit duty, so u = wheel speed (m/s) / 0.8586.
 KR = 0.8586

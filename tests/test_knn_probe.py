@@ -1,4 +1,4 @@
-"""train/knn_probe.py: DINO's weighted k-NN vote (by hand and against a brute-force reference), the frozen patch
+"""train/pretrain/knn_probe.py: DINO's weighted k-NN vote (by hand and against a brute-force reference), the frozen patch
 features, the random backbone train.run starts from, and the CLI (JSON with its run record, refusals)."""
 
 import json
@@ -8,10 +8,13 @@ import jax
 import numpy as np
 import pytest
 
-from train import augment, knn_probe, synthetic_voc
-from train import loader as loader_lib
-from train.voc_dataset import Split
-from vitjax import heads, preprocess, run_record, segmenter, vit
+from train.datasets import augment
+from train.pretrain import knn_probe
+from train.datasets import synthetic_voc
+from train.datasets import loader as loader_lib
+from train.datasets.voc import Split
+from vitjax import heads, preprocess, segmenter, vit
+from cli import run_record
 
 S = 1 / math.sqrt(2)
 # Four unit train features in 2-D and their classes; the query [1, 0] has cosine 1, 0, 0.7071, -1 with them.
@@ -125,7 +128,7 @@ def test_cli_writes_scores_after_the_run_record(data, tmp_path, capsys):
     assert "mIoU" in capsys.readouterr().out
     rec = json.loads(out.read_text())
     assert list(rec)[:5] == list(run_record.RECORD_KEYS)
-    assert rec["command"] == "python -m train.knn_probe " + " ".join(argv)
+    assert rec["command"] == "python -m train.pretrain.knn_probe " + " ".join(argv)
     assert (rec["backbone"], rec["depth"], rec["seed"], rec["split"], rec["k"]) == ("random", 1, 0, "test", 5)
     res = rec["results"]
     # of each image's 4x4 patches, those centred on row or column 28 lie in the ignored 4-pixel border: 3x3 left
@@ -141,7 +144,7 @@ def test_a_foreign_json_is_not_replaced(data, tmp_path, capsys):
     out.write_text('{"command": "python -m train.evaluate --run x"}\n')
     argv = ["--backbone", "random", "--blocks", "1", "--data", str(data), "--resolution", "32", "--json", str(out)]
     assert knn_probe.main(argv) == 2
-    assert "is not a result written by python -m train.knn_probe" in _one_line(capsys)
+    assert "is not a result written by python -m train.pretrain.knn_probe" in _one_line(capsys)
     assert out.read_text() == '{"command": "python -m train.evaluate --run x"}\n'
 
 

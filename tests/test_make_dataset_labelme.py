@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from train import make_dataset, voc_writer
+from train import make_dataset
+from train.datasets import voc_writer
 from vitjax.classes import CLASS_ID, CLASS_NAMES
 
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sim import client
-from train import make_dataset, voc_writer
+from train import make_dataset
+from train.datasets import voc_writer
 
 pytestmark = pytest.mark.skipif(not client.available(), reason="simulator venv missing: bash sim/setup.sh")
 
@@ -47,7 +48,7 @@ def test_bad_arguments_are_one_line(extra, fragment, tmp_path, capsys):
 
 
 def test_pose_spreads_mix_on_course_and_drifting_frames():
-    from train import sim_dataset
+    from train.datasets import sim_dataset
 
     mix = sim_dataset.POSE_SPREADS["drift"]
     spreads = [sim_dataset.pose_spread(42, i) for i in range(2000)]

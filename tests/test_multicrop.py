@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from train import multicrop as mc
+from train.pretrain import multicrop as mc
 
 OFF = mc.MultiCropConfig(global_size=32, local_size=16, local_crops_number=3, global_crops_scale=(1.0, 1.0),
                          p_flip=0.0, p_jitter=0.0, p_grayscale=0.0, blur=(0.0, 0.0, 0.0), p_solarize=0.0)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import vitjax
-from nav.overlay import TILE
+from nav.robot.overlay import TILE
 from train import run_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,7 +12,10 @@ import jax
 import numpy as np
 import pytest
 
-from train import multicrop, pretrain, pretrain_config, synthetic_voc
+from train.pretrain import cli as pretrain
+from train.pretrain import multicrop
+from train.pretrain import config as pretrain_config
+from train.datasets import synthetic_voc
 from vitjax import dino_model, vit
 
 ROOT = Path(__file__).resolve().parents[1]

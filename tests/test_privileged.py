@@ -1,5 +1,5 @@
 """The harness's calibration: painted lines and lane centre against the simulator's own render, and the
-privileged driver (nav/privileged.py) driving clean laps, charged when offset towards a line.
+privileged driver (nav/closedloop/privileged.py) driving clean laps, charged when offset towards a line.
 
 Run from the repo root:  .venv/bin/python -m pytest -q tests/test_privileged.py
 Needs the simulator venv (`bash sim/setup.sh`); without it the simulator tests skip, saying so. About a
@@ -14,10 +14,11 @@ import cv2
 import numpy as np
 import pytest
 
-from nav import evaluate as ev
-from nav import infractions as inf
-from nav import trajectory_plot
-from nav.privileged import PrivilegedPolicy, observe
+from nav import evaluate as evaluate_cli
+from nav.closedloop import harness as ev
+from nav.closedloop import infractions as inf
+from nav.closedloop import trajectory_plot
+from nav.closedloop.privileged import PrivilegedPolicy, observe
 from sim import client as simclient
 
 T = 0.585
@@ -58,7 +59,7 @@ def test_privileged_driver_passes_obstacles_in_the_other_lane(track):
 def test_painted_line_model_within_millimetres_of_a_sharp_render(sim, track):
     """The modelled line middles against a 4096x3072 top-down render (1.4 mm per pixel): on rays across
     every straight and curve tile of the loop, the middle of the rendered yellow / white texels lies within
-    a few millimetres of the model (nav/infractions.py STRAIGHT_LINES, CURVE_LINES)."""
+    a few millimetres of the model (nav/closedloop/infractions.py STRAIGHT_LINES, CURVE_LINES)."""
     sim.set_pose(-5.0, -5.0, 0.0)  # the robot off the map
     hsv = cv2.cvtColor(sim.top_down(4096, 3072), cv2.COLOR_RGB2HSV).astype(int)
     white = (hsv[..., 1] < 60) & (hsv[..., 2] > 150)
@@ -151,7 +152,7 @@ def test_privileged_driver_is_clean_on_the_held_out_obstacle_map():
 
 def test_cli_unknown_map_is_one_line(capsys):
     with pytest.raises(SystemExit) as e:
-        ev.main(["--baseline", "privileged", "--map", "no_such_map"])
+        evaluate_cli.main(["--baseline", "privileged", "--map", "no_such_map"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "unknown map 'no_such_map' (sim/maps has " in err and "vitjax_heldout" in err
 
@@ -160,7 +161,7 @@ def test_cli_offset_only_for_the_privileged_driver(capsys):
     for args, says in ((["--baseline", "hsv", "--offset", "0.07"], "--offset is for --baseline privileged"),
                        (["--baseline", "privileged", "--offset", "0.5"], "within +-0.2 m")):
         with pytest.raises(SystemExit) as e:
-            ev.main(args)
+            evaluate_cli.main(args)
         assert e.value.code == 2
         assert says in capsys.readouterr().err
 

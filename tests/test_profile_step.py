@@ -1,12 +1,12 @@
-"""nav/profile_step.py: the parts of one nav.step, their shares and matmul rates, at a tiny size; refusals."""
+"""nav/bench/profile_step.py: the parts of one nav.step, their shares and matmul rates, at a tiny size; refusals."""
 
 import json
 
 import numpy as np
 import pytest
 
-from nav import profile_step
-from vitjax import run_record
+from nav.bench import profile_step
+from cli import run_record
 
 
 def test_parts_shares_and_json(tmp_path, capsys):
@@ -14,7 +14,7 @@ def test_parts_shares_and_json(tmp_path, capsys):
             str(tmp_path / "p.json")]
     assert profile_step.main(argv) == 0
     rec = json.loads((tmp_path / "p.json").read_text())
-    assert rec["command"] == "python -m nav.profile_step " + " ".join(argv)
+    assert rec["command"] == "python -m nav.bench.profile_step " + " ".join(argv)
     assert all(k in rec for k in run_record.RECORD_KEYS)
     (row,) = rec["rows"]
     assert (row["depth"], row["resolution"], row["tokens"], row["attention_chunk"]) == (1, 32, 17, 8)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from results import render
-from vitjax import run_record
+from cli import run_record
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
@@ -128,7 +128,7 @@ def test_record_and_write(tmp_path):
 
 
 def test_run_record_needs_neither_torch_nor_a_jax_backend():
-    code = ("import sys; import vitjax.run_record as r; r.record('m', []); "
+    code = ("import sys; import cli.run_record as r; r.record('m', []); "
             "assert 'torch' not in sys.modules; "
             "from jax._src import xla_bridge; assert not xla_bridge.backends_are_initialized(), 'jax backend started'")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from nav import robot_loop
+from nav.robot import loop as robot_loop
 
 RATE = 50.0  # Hz: a period of 20 ms
 
@@ -109,7 +109,7 @@ def test_a_stop_signal_sends_zero_last(tmp_path, sig, sigint_at_start):
     log = tmp_path / "commands.txt"
     script = textwrap.dedent(f"""
         import numpy as np, sys
-        from nav import robot_loop
+        from nav.robot import loop as robot_loop
         class Endless:
             exhausted = False
             def latest(self, timeout):

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train import steps, synthetic_voc
+from train import steps
+from train.datasets import synthetic_voc
 from vitjax import backbones, heads, nav, param_tree, preprocess, resnet, segmenter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,7 +182,7 @@ def test_train_run_random_cnn_then_continue_from_its_model(data, tmp_path):
     # the random backbone's statistics were measured on the first training frames, then kept by the head phase
     # and by finetune (frozen in both phases)
     from train import run as train_run
-    from train import voc_dataset
+    from train.datasets import voc as voc_dataset
 
     fresh = segmenter.init(jax.random.key(0), model.config)
     split = voc_dataset.load_split(data, "train", len(voc_dataset.read_class_names(data)))

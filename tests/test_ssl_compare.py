@@ -1,4 +1,4 @@
-"""train/ssl_compare.py end to end at 32x32 with one block: both head runs, both k-NN probes, one JSON; refusals."""
+"""train/pretrain/ssl_compare.py end to end at 32x32 with one block: both head runs, both k-NN probes, one JSON; refusals."""
 
 import contextlib
 import io
@@ -8,8 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from train import knn_probe, ssl_compare, synthetic_voc
-from vitjax import run_record, segmenter, vit
+from train.pretrain import knn_probe
+from train.pretrain import ssl_compare
+from train.datasets import synthetic_voc
+from vitjax import segmenter, vit
+from cli import run_record
 
 TINY = ["--resolution", "32", "--epochs-head", "1", "--epoch-size", "4", "--batch-size", "2", "--workers", "1",
         "--k", "5"]
@@ -44,7 +47,7 @@ def test_json_holds_both_backbones_head_and_knn(compared):
     base, argv, out = compared
     rec = json.loads((base / "c.json").read_text())
     assert list(rec)[:5] == list(run_record.RECORD_KEYS)
-    assert rec["command"] == "python -m train.ssl_compare " + " ".join(argv)
+    assert rec["command"] == "python -m train.pretrain.ssl_compare " + " ".join(argv)
     s = rec["settings"]
     assert (s["phase"], s["blocks"], s["resolution"], s["epochs_head"], s["epoch_size"], s["seed"], s["k"]) == \
         ("head", 1, 32, 1, 4, 0, 5)
@@ -117,8 +120,9 @@ def test_eval_data_scores_both_probes_on_every_split_pooled(data, ssl, tmp_path,
     assert "--eval-data" in capsys.readouterr().out
     rec = json.loads((tmp_path / "c.json").read_text())
     assert rec["eval_data"] == {"data": str(extra), "splits": "train+val+test", "images": 4}
-    from train import evaluate, steps, voc_dataset
-    from train import loader as loader_lib
+    from train import evaluate, steps
+    from train.datasets import voc as voc_dataset
+    from train.datasets import loader as loader_lib
 
     names = voc_dataset.read_class_names(data)
     pooled = ssl_compare.pooled_splits(extra, names)

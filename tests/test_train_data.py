@@ -5,10 +5,10 @@ import shutil
 import numpy as np
 import pytest
 
-from train import augment as aug
-from train import loader as loader_lib
-from train import synthetic_voc
-from train import voc_dataset as voc
+from train.datasets import augment as aug
+from train.datasets import loader as loader_lib
+from train.datasets import synthetic_voc
+from train.datasets import voc
 
 
 @pytest.fixture()

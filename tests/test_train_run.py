@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train import checkpoints, run, synthetic_voc
+from train import checkpoints, run
+from train.datasets import synthetic_voc
 from train import evaluate as evaluate_cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,8 +90,8 @@ def test_kill_and_resume_ends_like_an_uninterrupted_run(data, uninterrupted, tmp
 
 def test_vitjax_load_returns_the_trained_model(uninterrupted, data):
     import vitjax
-    from train import voc_dataset
-    from train.augment import resize
+    from train.datasets import voc as voc_dataset
+    from train.datasets.augment import resize
 
     out, _ = uninterrupted
     model = vitjax.load(out)

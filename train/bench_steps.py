@@ -9,7 +9,7 @@ nn.Sequential MLP head, NLL; head phase: backbone under no_grad, Adam on the hea
 the same process and thread count; --bf16 times vitjax's steps with bf16 matmul inputs too (f32 master weights).
 Timing is paired: each of --rounds rounds runs --steps steps of every pipeline of every phase back to back, so a
 slow moment of the machine hits all of a round; a ratio is the median of the per-round ratios, with its min-max.
---json writes the run record (command, commit, machine, date: vitjax/run_record.py) and per resolution
+--json writes the run record (command, commit, machine, date: cli/run_record.py) and per resolution
 {"resolution", "patches", "forward_s", "phases": {phase: {"vitjax_s", "vitjax_patches_per_s", "vitjax_round_s"
 [, "torch_s", "torch_patches_per_s", "torch_round_s", "ratio", "ratio_min", "ratio_max"] [, "vitjax_bf16_s",
 "vitjax_bf16_patches_per_s", "vitjax_bf16_round_s", "bf16_over_f32"(_min, _max) (> 1: bf16 faster)
@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import steps
-from vitjax import heads, preprocess, run_record, segmenter, vit
+from vitjax import heads, preprocess, segmenter, vit
+from cli import run_record
 from vitjax.classes import CLASS_NAMES
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 from vitjax.execution import Execution
 from vitjax.resolution import resolution_error
 

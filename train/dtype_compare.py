@@ -20,11 +20,12 @@ import json
 import sys
 from pathlib import Path
 
-from train import knn_probe, run_config
+from train import run_config
+from train.pretrain import knn_probe
 from train import run as run_lib
-from train.ssl_compare import SCORES, CompareError, head_result
+from train.pretrain.ssl_compare import SCORES, CompareError, head_result
 from vitjax.atomic_dir import check_output
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 
 MODULE = "train.dtype_compare"
 DTYPES = ("float32", "bfloat16")

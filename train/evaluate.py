@@ -7,7 +7,7 @@
 The same weights run at every resolution R (the position embedding is resized); each score is against the
 split's masks downscaled to (R/8, R/8) with nearest-neighbour, over all pooled patches. Prints a table and
 writes JSON (default RUN/evaluate_<split>.json) that starts with the run record (command, commit, machine, date:
-vitjax/run_record.py). Bad input: one line on stderr, exit code 2.
+cli/run_record.py). Bad input: one line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -19,11 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from train import loader as loader_lib
-from train import steps, voc_dataset
-from vitjax import backbones, metrics, run_record, segmenter, store
-from vitjax.cli_exit import EXIT_REFUSED
-from vitjax.output_path import check_writable
+from train.datasets import loader as loader_lib
+from train import steps
+from train.datasets import voc as voc_dataset
+from vitjax import backbones, metrics, segmenter, store
+from cli import run_record
+from cli.exit_codes import EXIT_REFUSED
+from cli.output_path import check_writable
 from vitjax.resolution import check_resolution
 
 

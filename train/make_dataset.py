@@ -1,4 +1,4 @@
-"""Make a labelled dataset in the VOC layout (see train/voc_writer.py), from the simulator or from labelme.
+"""Make a labelled dataset in the VOC layout (see train/datasets/voc_writer.py), from the simulator or from labelme.
 
     python -m train.make_dataset sim --out data/sim_3000 --n 3000 --seed 7 --resolution 240   # the sim preset's data
     python -m train.make_dataset sim --out data/duckietown_sim --n 100 --seed 42 --resolution 240 --poses lane
@@ -21,9 +21,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from train import labelme_import, voc_writer
+from train.datasets import labelme as labelme_import
+from train.datasets import voc_writer
 from vitjax.atomic_dir import check_output
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 
 SIM_MAPS = ("vitjax_loop", "vitjax_obstacles")  # `sim`'s default maps: a plain loop and one with obstacles
 

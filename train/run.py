@@ -42,10 +42,12 @@ import numpy as np
 
 from tqdm import tqdm
 
-from train import augment, checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps, voc_dataset
-from train import loader as loader_lib
+from train import checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps
+from train.datasets import augment
+from train.datasets import voc as voc_dataset
+from train.datasets import loader as loader_lib
 from vitjax import backbones, heads, preprocess, resnet, segmenter, store
-from vitjax.cli_exit import EXIT_REFUSED
+from cli.exit_codes import EXIT_REFUSED
 from vitjax.execution import Execution
 from vitjax.resolution import check_resolution
 

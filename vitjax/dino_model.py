@@ -26,7 +26,7 @@ def expected_shapes(vit_config: vit.ViTConfig, head_config: dino_head.DINOHeadCo
 
 def save(out_dir, state: dict, vit_config: vit.ViTConfig, head_config: dino_head.DINOHeadConfig, epoch: int,
          source: dict, *, overwrite: bool = False):
-    """Write student, teacher and centre of a DINO train state (train/dino_step.py) to `out_dir`."""
+    """Write student, teacher and centre of a DINO train state (train/pretrain/dino_step.py) to `out_dir`."""
     tree = {"student": state["student"], "teacher": state["teacher"], "center": state["center"]}
     store.check_shapes(tree, expected_shapes(vit_config, head_config), "DINO state does not match its configs")
     record = {"vit": dataclasses.asdict(vit_config), "head": dataclasses.asdict(head_config), "epoch": int(epoch),

@@ -1,0 +1,1 @@
+"""The benchmarks: Table I with its deployment peers, the step profile, robot latency. Nothing imports this room."""

@@ -1,0 +1,1 @@
+"""Datasets: VOC read/write, labelme and simulator import, augmentations, the loader. Imports no training code."""

@@ -1,0 +1,1 @@
+"""Self-supervised pretraining (DINO, iBOT) and the probes that judge a backbone."""
