@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from convert import dino_to_flax
+from convert import dino_conversion
 from convert.torch_reference import random_reference
 from vitjax import pos_embed, vit
 from cli import run_record
@@ -45,7 +45,7 @@ def parity_images(h: int, w: int) -> np.ndarray:
 
 
 def converted_models(reference, workdir, depths=DEPTHS) -> dict:
-    """{depth: (params, config)} of `reference` through the real converter (a .pth on disk, dino_to_flax,
+    """{depth: (params, config)} of `reference` through the real converter (a .pth on disk, dino_conversion,
     vit.load), as a user converts DINO's file."""
     workdir = Path(workdir)
     pth = workdir / "dino_deitsmall8_random.pth"
@@ -53,7 +53,7 @@ def converted_models(reference, workdir, depths=DEPTHS) -> dict:
     out = {}
     for depth in depths:
         target = workdir / f"backbone_{depth}"
-        dino_to_flax.convert(pth, target, blocks=depth)
+        dino_conversion.convert(pth, target, blocks=depth)
         out[depth] = vit.load(target)
     return out
 

@@ -1,4 +1,5 @@
-"""A PyTorch ViT-S/8 written from the DINO facts in REFERENCE.md: the ground truth our JAX model must match.
+"""A PyTorch ViT-S/8 written from the official DINO code (facebookresearch/dino, vision_transformer.py): the
+ground truth our JAX model must match.
 
 Module and parameter names reproduce DINO's state_dict exactly (cls_token, pos_embed, patch_embed.proj,
 blocks.<i>.{norm1, attn.qkv, attn.proj, norm2, mlp.fc1, mlp.fc2}, norm). Input is NCHW, normalised.

@@ -40,7 +40,7 @@ class Bottleneck(nn.Module):
 
 
 class ResNet50Cut(nn.Module):
-    """The paper's cuts of a torchvision ResNet-50 (REFERENCE.md): features (B, 512, H/8, W/8)."""
+    """The paper's cuts of a torchvision ResNet-50 (cnn24, cnn32: vitjax/resnet.py): features (B, 512, H/8, W/8)."""
 
     def __init__(self, arch: str = "cnn24"):
         super().__init__()

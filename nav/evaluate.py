@@ -37,6 +37,7 @@ II and III are rendered from such files in results/closed_loop/ (python -m resul
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 
@@ -64,7 +65,42 @@ def _size(text: str):
     return w, h
 
 
+@dataclasses.dataclass(frozen=True)
+class Driver:
+    """Who drives the laps: the policy, its name and input resolution (the table's and the JSON's), and what it
+    brings besides: the simulator it needed before the laps (privileged: the obstacles), the harness's `observe`
+    hook, and its own JSON fields."""
+
+    policy: object
+    name: str
+    resolution: int | None
+    sim: object = None
+    observe: object = None
+    extra: dict = dataclasses.field(default_factory=dict)
+
+
 def main(argv=None) -> int:
+    p = _parser()
+    a = p.parse_args(argv)
+    outer = a.outer if a.outer is not None else (a.laps // 2 if a.inner is None else 0)
+    inner = a.inner if a.inner is not None else (a.laps - a.laps // 2 if a.outer is None else 0)
+    map_name = _check(p, a, outer, inner)
+    try:
+        driver = _driver(p, a, map_name)
+        result = _drive(a, driver, outer, inner, map_name)
+    except SimError as e:
+        print(f"evaluate: error: {e}", file=sys.stderr)
+        return 1
+    print(harness.table(result, driver.name, driver.resolution))
+    image = result.pop("top_down")
+    result.update(model=driver.name, resolution=driver.resolution, sim_resolution=list(a.sim_resolution),
+                  source=a.run or a.baseline, max_seconds=a.max_seconds, latency_frames=a.latency_frames,
+                  delay=a.delay, **driver.extra)
+    _write(a, result, image, argv)
+    return 0
+
+
+def _parser() -> _Parser:
     p = _Parser(prog="python -m nav.evaluate", description=__doc__.split("\n")[0])
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", help="train.run directory with the model to drive (vitjax.load)")
@@ -95,9 +131,11 @@ def main(argv=None) -> int:
                         "centre")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write the top-down trajectory PNG here")
-    a = p.parse_args(argv)
-    outer = a.outer if a.outer is not None else (a.laps // 2 if a.inner is None else 0)
-    inner = a.inner if a.inner is not None else (a.laps - a.laps // 2 if a.outer is None else 0)
+    return p
+
+
+def _check(p, a, outer: int, inner: int) -> str:
+    """Refuse (p.error: one line, exit 2) the first bad flag, before anything loads or drives -> the map's name."""
     if a.laps < 1 or outer < 0 or inner < 0 or outer + inner < 1:
         p.error("need at least one lap (--laps >= 1, --outer/--inner >= 0)")
     if a.resolution is not None and (bad := resolution_error(a.resolution, "--resolution")):
@@ -108,7 +146,7 @@ def main(argv=None) -> int:
         p.error(f"--max-seconds must be > 0, got {a.max_seconds}")
     map_name = a.map or harness.SCENES[a.scene]
     try:
-        map_file = harness.map_path(map_name)
+        harness.map_path(map_name)
     except ValueError as e:
         p.error(str(e))
     if a.offset and a.baseline != "privileged":
@@ -121,60 +159,67 @@ def main(argv=None) -> int:
                 check_writable(path, flag)  # before the laps are driven
             except ValueError as e:
                 p.error(str(e))
-    sim = observe = None  # set by a driver that needs the simulator before the laps (privileged)
+    return map_name
+
+
+def _driver(p, a, map_name: str) -> Driver:
     if a.run:
-        import vitjax
-        from nav.robot.policy import vit_policy
-        from vitjax import backbones
-        from vitjax.store import CheckpointFormatError
-
-        try:
-            model = vitjax.load(a.run)
-        except (CheckpointFormatError, OSError) as e:
-            p.error(str(e))
-        dtype = driving_dtype(a.compute_dtype)
-        policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype)
-        name, res = backbones.name(model.config.backbone), a.resolution or model.resolution
-    elif a.baseline == "privileged":  # it needs the obstacles' collision boxes: the simulator first
-        from nav.closedloop.privileged import PrivilegedPolicy, observe
-
-        try:
-            sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1])
-        except SimError as e:
-            print(f"evaluate: error: {e}", file=sys.stderr)
-            return 1
-        track = inf.Track.from_map(map_file)
-        policy = PrivilegedPolicy(track, offset=a.offset, obstacles=sim.objects())
-        name, res = "privileged" + (f" {a.offset:+.2f} m" if a.offset else ""), None
-    elif a.baseline in ("dt-core", "dt-core-agent"):
+        return _model_driver(p, a)
+    if a.baseline == "privileged":
+        return _privileged_driver(a, map_name)
+    if a.baseline in ("dt-core", "dt-core-agent"):
         from nav.closedloop.dtcore import DtCorePolicy
 
         res = a.resolution or 120
         policy = DtCorePolicy(img_height=res, params="agent" if a.baseline == "dt-core-agent" else "default")
-        name = a.baseline
-    else:
-        from nav.closedloop.hsv_baseline import HsvPolicy
+        return Driver(policy, a.baseline, res)
+    from nav.closedloop.hsv_baseline import HsvPolicy
 
-        res = a.resolution or 480
-        policy, name = HsvPolicy(task=a.scene, resolution=res, ranges=a.ranges), f"hsv ({a.ranges})"
+    res = a.resolution or 480
+    return Driver(HsvPolicy(task=a.scene, resolution=res, ranges=a.ranges), f"hsv ({a.ranges})", res)
+
+
+def _model_driver(p, a) -> Driver:
+    """--run: the trained model through the robot's policy (nav/robot/policy.py); a bad directory is p.error."""
+    import vitjax
+    from nav.robot.policy import vit_policy
+    from vitjax import backbones
+    from vitjax.store import CheckpointFormatError
+
     try:
-        result = harness.evaluate(policy, a.scene, outer, inner, sim_size=a.sim_resolution,
-                          latency_frames=a.latency_frames, delay=a.delay, max_seconds=a.max_seconds,
-                          top_down=bool(a.plot), sim=sim, observe=observe, map_name=map_name)
-    except SimError as e:
-        print(f"evaluate: error: {e}", file=sys.stderr)
-        return 1
+        model = vitjax.load(a.run)
+    except (CheckpointFormatError, OSError) as e:
+        p.error(str(e))
+    dtype = driving_dtype(a.compute_dtype)
+    policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype)
+    return Driver(policy, backbones.name(model.config.backbone), a.resolution or model.resolution,
+                  extra={"compute_dtype": dtype or "float32"})
+
+
+def _privileged_driver(a, map_name: str) -> Driver:
+    """The yardstick needs the obstacles' collision boxes: it opens the simulator first (SimError if it cannot)."""
+    from nav.closedloop.privileged import PrivilegedPolicy, observe
+
+    sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1])
+    track = inf.Track.from_map(harness.map_path(map_name))
+    policy = PrivilegedPolicy(track, offset=a.offset, obstacles=sim.objects())
+    name = "privileged" + (f" {a.offset:+.2f} m" if a.offset else "")
+    return Driver(policy, name, None, sim=sim, observe=observe, extra={"offset_m": a.offset})
+
+
+def _drive(a, driver: Driver, outer: int, inner: int, map_name: str) -> dict:
+    """harness.evaluate under the flags; closes the simulator the driver opened (evaluate closes its own)."""
+    try:
+        return harness.evaluate(driver.policy, a.scene, outer, inner, sim_size=a.sim_resolution,
+                                latency_frames=a.latency_frames, delay=a.delay, max_seconds=a.max_seconds,
+                                top_down=bool(a.plot), sim=driver.sim, observe=driver.observe, map_name=map_name)
     finally:
-        if sim is not None:  # the privileged driver's (evaluate closes its own)
-            sim.close()
-    print(harness.table(result, name, res))
-    image = result.pop("top_down")
-    result.update(model=name, resolution=res, sim_resolution=list(a.sim_resolution), source=a.run or a.baseline,
-                  max_seconds=a.max_seconds, latency_frames=a.latency_frames, delay=a.delay)
-    if a.run:
-        result["compute_dtype"] = dtype or "float32"
-    if a.baseline == "privileged":
-        result["offset_m"] = a.offset
+        if driver.sim is not None:
+            driver.sim.close()
+
+
+def _write(a, result: dict, image, argv) -> None:
+    """--plot (the top-down trajectories) and --json (the run record and the result)."""
     if a.plot:
         from nav.closedloop import trajectory_plot
 
@@ -186,7 +231,6 @@ def main(argv=None) -> int:
 
         run_record.write(a.json, result, "nav.evaluate", argv, indent=1)
         print(f"wrote {a.json}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from nav.robot import duckiebot_flags  # light: the SDK loads only when a robot is the source
+from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
 
 
@@ -64,7 +64,9 @@ def main(argv=None) -> int:
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=driving_dtype(args.compute_dtype))
         if args.source.startswith("duckiebot:"):
-            source = duckiebot_flags.open_link(args.source, args, log)
+            from nav.robot import duckiebot  # OpenCV; the SDK loads when it connects
+
+            source = duckiebot.open_link(args.source, args, log)
         else:
             source = frame_sources.open_source(args.source)
     except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config or output path

@@ -20,18 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nav.robot.frame_sources import read_frame
 from vitjax import attention_maps, preprocess, store, vit
 from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
 from vitjax.resolution import check_resolution
-
-
-def read_frame(path: Path) -> np.ndarray:
-    """uint8 RGB (H, W, 3)."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"cannot read an image from {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def prepare(rgb: np.ndarray, resolution: int) -> np.ndarray:

@@ -30,7 +30,7 @@ import textwrap
 from pathlib import Path
 
 from results.formats import ResultsError, describe, load, origin, paper_number, rate, sci, span  # noqa: F401
-from results.table_i import _peer_table, bench, bench_notes  # noqa: F401
+from results.table_i import bench, bench_notes
 
 RESULTS = Path(__file__).resolve().parent
 README = RESULTS.parent / "README.md"

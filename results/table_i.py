@@ -83,7 +83,7 @@ def bench(results: Path) -> str:
             f"{j['params']:,}", rate(j["images_per_s"]), rate(b["images_per_s"]) if b else "-", torch_ips,
             ratio(j), ratio(b), rss, f"{j['share_of_matmul']:.0%}", _quality_cell(quality, row), theirs]) + " |")
     peers, peer_rows = _bench_rows(results, (PEER_FILE,))
-    return "\n".join(lines + _peer_table(peer_rows, peers[PEER_FILE]))
+    return "\n".join(lines + peer_table(peer_rows, peers[PEER_FILE]))
 
 
 # nav.bench --peers: the runtimes a deployer would pick instead, by precision (OpenVINO's default is bf16 on AMX).
@@ -92,7 +92,7 @@ PEER_COLUMNS = (("torch-compile", "torch.compile"), ("onnxruntime", "ONNX Runtim
 F32_PEERS = ("torch", "torch-compile", "onnxruntime", "openvino-f32")
 
 
-def _peer_table(rows, record: dict | None = None) -> list[str]:
+def peer_table(rows, record: dict | None = None) -> list[str]:
     """Table I beside the deployment peers (rows measured with --peers): images/s of every pipeline, vitjax f32
     against the fastest f32 peer and vitjax bf16 against OpenVINO's default precision (paired ratios, min-max)."""
     rows = [r for r in rows if all("images_per_s" in r.get(p, {}) for p, _ in PEER_COLUMNS)]

@@ -11,6 +11,14 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# One persistent XLA compilation cache for the whole suite, its xdist workers and every subprocess they start
+# (the CLIs under test inherit os.environ): a computation compiled once is read back by every later process.
+# It lives in the checkout (build/ is git-ignored), so a fresh clone starts cold and a run measures that.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / "build" / "jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
 # Measured max-abs differences, printed at the end of the run (the numbers our notes report).
 PARITY: dict[str, float] = {}
 
@@ -44,6 +52,17 @@ def sim():
         pytest.skip("simulator venv missing: run `bash sim/setup.sh`")
     with simclient.SimClient("vitjax_loop", 160, 120) as s:
         yield s
+
+
+def pytest_sessionfinish(session):
+    """Under xdist a worker hands its parity numbers to the controller, which prints them all."""
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["parity"] = dict(PARITY)
+
+
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: absent without xdist
+def pytest_testnodedown(node, error):
+    PARITY.update(getattr(node, "workeroutput", {}).get("parity", {}))
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -12,6 +12,7 @@ import pytest
 
 from nav.bench import cli as bench
 from nav.bench import models as bench_models
+from nav.bench import pipelines
 from vitjax import controller
 from vitjax.classes import CLASS_ID, CLASS_NAMES
 
@@ -87,7 +88,7 @@ def test_bad_arguments(capsys):
 
 
 def test_a_failing_worker_is_reported_and_the_others_still_run():
-    out = bench.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
+    out = pipelines.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
     assert out["no-such-framework"] == {
         "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
                  "('vitjax', 'vitjax-bf16', 'torch', 'torch-compile', 'onnxruntime', 'openvino-f32', 'openvino')"}
@@ -117,7 +118,7 @@ def _class_maps(gh, gw):
 def test_the_torch_pipelines_numpy_controller_is_vitjax_steer(task, grid):
     """nav.bench's PyTorch pipeline steers with numpy; it must give vitjax.controller.steer's omega."""
     config = controller.ControllerConfig(task=task)
-    control = bench.numpy_controller(*grid, config)
+    control = pipelines.numpy_controller(*grid, config)
     omegas = []
     for class_map in _class_maps(*grid):
         _, out = controller.steer(jnp.asarray(class_map), jnp.float32(0.0), config)
@@ -132,7 +133,7 @@ def test_the_torch_pipelines_numpy_controller_is_vitjax_steer(task, grid):
 
 def test_numpy_controller_refuses_the_integrating_form():
     with pytest.raises(ValueError, match="proportional"):
-        bench.numpy_controller(8, 8, controller.ControllerConfig(form="integrating"))
+        pipelines.numpy_controller(8, 8, controller.ControllerConfig(form="integrating"))
 
 
 def test_both_pipelines_use_the_project_constants():
@@ -149,4 +150,4 @@ def test_both_pipelines_use_the_project_constants():
         assert [name for name, _ in linear] == list(config.layer_names)
         assert [(m.in_features, m.out_features) for _, m in linear] == list(zip(config.widths, config.widths[1:]))
         assert config.widths == (dim, 200, 100, len(CLASS_NAMES))
-    assert bench.CONTROL == controller.ControllerConfig(task="lane")
+    assert pipelines.CONTROL == controller.ControllerConfig(task="lane")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nav.bench import cli as bench
+from nav.bench import pipelines
 from nav.bench import models as bench_models
 from nav.bench import peers as bench_peers
 
@@ -35,7 +35,7 @@ def test_the_deployed_model_is_the_reference_pipelines_network():
     from convert.torch_reference import VisionTransformer, mlp_head
 
     for r in (64, 240):
-        torch.manual_seed(0)  # nav.bench.pipeline_torch's construction order
+        torch.manual_seed(0)  # nav.bench.pipelines.pipeline_torch's construction order
         backbone, head = VisionTransformer(depth=1).eval(), mlp_head(bench_models.head_config(1).widths).eval()
         with torch.no_grad():  # pos_embed is zero at init: give the bicubic resize something to do
             backbone.pos_embed.normal_(generator=torch.Generator().manual_seed(1))
@@ -86,7 +86,7 @@ def test_tiny_benchmark_with_peers_writes_ratios_and_versions(tmp_path):
     assert row["torch-compile"]["torch"] == row["torch"]["torch"] and row["torch-compile"]["compile_s"] > 0
     assert row["onnxruntime"]["onnxruntime"] == "1.32.0"
     assert row["openvino-f32"]["openvino_precision"] == "f32"
-    for fw in bench.VITJAX:
+    for fw in pipelines.VITJAX:
         j = row[fw]
         assert set(j["ratios"]) == set(others)
         assert set(j["peer_rounds"]["ratios"]) == set(bench_peers.PEERS)  # the peers' own paired rounds
@@ -104,7 +104,7 @@ def test_tiny_benchmark_with_peers_writes_ratios_and_versions(tmp_path):
 
 def test_a_peer_without_its_package_is_one_line(monkeypatch, capsys):
     monkeypatch.setitem(bench_peers.PEER_PACKAGES, "onnxruntime", ("no_such_package_vitjax",))
-    assert bench.serve("onnxruntime", 1, 64) == 2
+    assert pipelines.serve("onnxruntime", 1, 64) == 2
     assert capsys.readouterr().err == ("bench worker: onnxruntime needs the package 'no_such_package_vitjax': "
                                        "pip install -e '.[bench]'\n")
 

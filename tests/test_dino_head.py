@@ -29,7 +29,7 @@ def test_init_follows_dino():
 @pytest.mark.parametrize("norm_last_layer", [True, False])
 def test_forward_and_gradients_match_pytorch(norm_last_layer):
     torch = pytest.importorskip("torch")
-    from convert import flax_to_dino
+    from convert import dino_export
     from convert.torch_dino_reference import DINOHead
 
     torch.manual_seed(0)
@@ -38,7 +38,7 @@ def test_forward_and_gradients_match_pytorch(norm_last_layer):
     ref = DINOHead(24, 40, 32, 8, norm_last_layer)
     with torch.no_grad():
         ref.last_layer.weight_g.mul_(1.5)  # a weight_g != 1 must be applied, not assumed
-    params = flax_to_dino.head_from_dino({k: v.detach().numpy() for k, v in ref.state_dict().items()}, cfg)
+    params = dino_export.head_from_dino({k: v.detach().numpy() for k, v in ref.state_dict().items()}, cfg)
     x = np.random.default_rng(0).normal(size=(5, 24)).astype(np.float32)
     out_ref = ref(torch.from_numpy(x))
     out = dino_head.apply(params, x, cfg)
@@ -48,12 +48,12 @@ def test_forward_and_gradients_match_pytorch(norm_last_layer):
     out_ref.square().sum().backward()
     grads = jax.grad(lambda p: (dino_head.apply(p, x, cfg) ** 2).sum())(params)
     g_ref = {k: p.grad.numpy() for k, p in ref.named_parameters() if p.grad is not None}
-    g_ours = flax_to_dino.head_to_dino(grads)
+    g_ours = dino_export.head_to_dino(grads)
     assert ("last_layer.weight_g" in g_ref) == (not norm_last_layer)
     if norm_last_layer:  # frozen in DINO (requires_grad False): no gradient here either
         np.testing.assert_array_equal(g_ours["last_layer.weight_g"], 0.0)
     for name, g in g_ref.items():
         scale = float(np.abs(g).max())  # float32 sums of ~10 terms: compare relative to the tensor's scale
         assert float(np.abs(g_ours[name] - g).max()) < 1e-5 * scale, name
-    for name, value in flax_to_dino.head_to_dino(params).items():  # the names are a round trip
+    for name, value in dino_export.head_to_dino(params).items():  # the names are a round trip
         np.testing.assert_array_equal(value, ref.state_dict()[name].numpy())

@@ -42,10 +42,10 @@ def _torch_crops(global_crops, local_crops):
 
 
 def _ours(module):
-    from convert import flax_to_dino
+    from convert import dino_export
 
     sd = {k: v.detach().numpy().copy() for k, v in module.state_dict().items()}
-    return flax_to_dino.model_from_dino(sd, VIT, HEAD)
+    return dino_export.model_from_dino(sd, VIT, HEAD)
 
 
 @pytest.fixture()
@@ -83,9 +83,9 @@ def test_one_step_matches_pytorch(reference):
     # Adam's first step moves an element by ~lr * g / (|g| + eps): where the true gradient is 0 (the key bias:
     # softmax ignores a per-row constant) g is float noise ~ eps in both frameworks and so is the move. Every
     # element with |g| >= 1e-7 is compared; that must be nearly all of them.
-    from convert import flax_to_dino
+    from convert import dino_export
 
-    ours = flax_to_dino.model_to_dino(state["student"])
+    ours = dino_export.model_to_dino(state["student"])
     theirs = {k: v.detach().numpy() for k, v in student_t.state_dict().items()}
     compared = total = 0
     diff = 0.0
@@ -96,7 +96,7 @@ def test_one_step_matches_pytorch(reference):
     assert compared > 0.98 * total
     assert diff < 1e-5
     assert _max_diff(ours, {k: theirs[k] for k in ours}) < 1e-4  # everything, noise-driven moves included
-    moved = float(np.abs(ours["backbone.blocks.0.mlp.fc1.weight"] - flax_to_dino.model_to_dino(teacher0)[
+    moved = float(np.abs(ours["backbone.blocks.0.mlp.fc1.weight"] - dino_export.model_to_dino(teacher0)[
         "backbone.blocks.0.mlp.fc1.weight"]).max())
     assert moved > 5e-4  # a step of lr 1e-3 really happened
     # teacher: the EMA of the updated student, to float32 rounding (and so torch's within (1 - m) * 1e-5)
@@ -104,7 +104,7 @@ def test_one_step_matches_pytorch(reference):
     for t, t0, s in zip(jax.tree.leaves(state["teacher"]), jax.tree.leaves(teacher0), jax.tree.leaves(state["student"])):
         np.testing.assert_allclose(t, t0 * m + s * np.float32(1 - HYPER["momentum"]), rtol=2e-7, atol=1e-9)
     teacher_theirs = {k: v.numpy() for k, v in teacher_t.state_dict().items()}
-    teacher_ours = flax_to_dino.model_to_dino(state["teacher"])
+    teacher_ours = dino_export.model_to_dino(state["teacher"])
     for name, value in teacher_theirs.items():
         np.testing.assert_allclose(teacher_ours[name], value, rtol=3e-7, atol=1e-7, err_msg=name)
     np.testing.assert_allclose(state["center"], loss_t.center.numpy(), rtol=1e-6, atol=1e-8)

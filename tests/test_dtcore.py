@@ -352,7 +352,7 @@ def test_closed_loop_smoke(sim):
     one frame of hold, progress along the loop, no major infraction."""
     from nav.closedloop import harness as ev
 
-    result = ev.evaluate(DtCorePolicy(), "lane", outer=1, inner=0, sim=sim, max_seconds=10.0)
+    result = ev.evaluate(DtCorePolicy(), "lane", outer=1, inner=0, sim=sim, max_seconds=10.0, latency_frames=1)
     (run,) = result["runs"]
     assert run["steps"] == 300 and run["hold_frames"] == 1 and run["major"] == 0
     assert run["progress_m"] > 0.8  # 0.70 * 0.19 m/s for 10 s = 1.33 m at full speed

@@ -124,7 +124,7 @@ def test_a_robot_that_never_moves_is_stuck():
 
 @needs_sim
 def test_oracle_completes_a_lap_without_major_infractions(sim):
-    result = ev.evaluate(Oracle(), "lane", outer=1, inner=0, sim=sim, observe=observe)
+    result = ev.evaluate(Oracle(), "lane", outer=1, inner=0, sim=sim, observe=observe, latency_frames=1)
     (run,) = result["runs"]
     assert run["direction"] == "outer" and run["completed"] == 1 and run["major"] == 0
     (lap,) = run["laps"]
@@ -133,7 +133,7 @@ def test_oracle_completes_a_lap_without_major_infractions(sim):
     assert 50 < lap["time"] < 90 and lap["mean_abs_dist"] < 0.06
     assert run["progress_m"] >= result["loop_length_m"]
     assert lap["minor"] == sum(e["kind"] == "minor" and not e.get("cancelled") for e in run["events"])
-    assert run["hold_frames"] == 1  # a microsecond policy steers every frame
+    assert run["hold_frames"] == 1  # pinned (the hold is measured in test_slow_policy_holds_commands_for_its_compute_time)
     closed = [e["seconds"] for e in run["events"] if "seconds" in e]
     assert all(d > 0 for d in closed) and lap["line_seconds"] == pytest.approx(sum(closed), abs=0.2)
 
@@ -142,7 +142,7 @@ def test_oracle_completes_a_lap_without_major_infractions(sim):
 def test_leaving_the_road_is_a_major_infraction_and_the_robot_is_put_back(sim):
     turner = Turner()
     run = ev.drive(sim, turner, ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml"), -1, 1,
-                   max_seconds=12.0)
+                   max_seconds=12.0, latency_frames=1)
     majors = [e for e in run["events"] if e["kind"] == "major"]
     assert len(majors) >= 2 and run["major"] == len(majors) and run["completed"] == 0
     assert majors[0]["reason"] in ("off-road", "stuck")
@@ -177,7 +177,7 @@ def test_hsv_baseline_gives_finite_commands_and_a_lap_count(sim):
             return v, omega, out
 
     result = ev.evaluate(Recording(task="lane", resolution=160), "lane", outer=1, inner=0, sim=sim,
-                         max_seconds=8.0)
+                         max_seconds=8.0, latency_frames=1)
     (run,) = result["runs"]
     assert len(commands) > 100 and all(math.isfinite(v) and math.isfinite(w) for v, w in commands)
     assert any(w != 0 for _, w in commands)  # it does steer on what it sees

@@ -1,4 +1,5 @@
-"""The HSV line-detection baseline (nav/closedloop/hsv_baseline.py): masks, patch class map, steering, simulator frames.
+"""The HSV line-detection baseline (nav/closedloop/hsv_baseline.py): masks, patch class map, steering, simulator
+frames (its detection measured by nav/closedloop/hsv_check.py).
 
 Run from the repo root:  /work/venv/bin/python -m pytest -q tests/test_hsv_baseline.py
 The simulator tests need the simulator venv (`bash sim/setup.sh`); without it they skip, saying so.
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 from nav.closedloop import hsv_baseline as hb
+from nav.closedloop import hsv_check
 from sim import client as simclient
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
@@ -103,7 +105,7 @@ def test_detected_line_patches_overlap_the_simulators_labels():
     and the sim-tuned variant finds more. Measured (12 poses, 320x240, R 480): white patch recall 1.00,
     yellow 0.67 (dt-core) / 0.93 (sim)."""
     with simclient.SimClient("vitjax_loop", 320, 240) as sim:
-        result = {r: hb.check(r, resolution=240, poses=4, sim=sim) for r in ("dt-core", "sim")}
+        result = {r: hsv_check.check(r, resolution=240, poses=4, sim=sim) for r in ("dt-core", "sim")}
     white = result["dt-core"]["white-lane"]
     assert white["patch_recall"] > 0.9 and white["patch_precision"] > 0.5
     yellow, yellow_sim = result["dt-core"]["yellow-lane"], result["sim"]["yellow-lane"]

@@ -35,16 +35,16 @@ def _nchw(a):
 
 
 def _ours(student):
-    from convert import flax_to_dino
+    from convert import dino_export
 
     sd = {k: v.detach().numpy().copy() for k, v in student.state_dict().items()}
     masked = sd.pop("backbone.masked_embed")
-    return flax_to_dino.model_from_dino(sd, VIT, HEAD) | {dino_step.MASKED_EMBED: masked}
+    return dino_export.model_from_dino(sd, VIT, HEAD) | {dino_step.MASKED_EMBED: masked}
 
 
 def test_one_ibot_step_matches_pytorch():
     torch = pytest.importorskip("torch")
-    from convert import flax_to_dino
+    from convert import dino_export
     from convert import torch_dino_reference as ref
 
     student_t, teacher_t = ref.tiny_ibot_models(seed=1)
@@ -65,7 +65,7 @@ def test_one_ibot_step_matches_pytorch():
     for ours, theirs in ((out["loss"], loss_ref), (out["cls_loss"], cls_ref), (out["patch_loss"], patch_ref)):
         assert abs(float(ours) - theirs) / theirs < 1e-6
     assert float(out["loss"]) == pytest.approx(float(out["cls_loss"]) + LAMBDA2 * float(out["patch_loss"]), rel=1e-6)
-    ours_sd = flax_to_dino.model_to_dino(dino_step.networks(state["student"]))
+    ours_sd = dino_export.model_to_dino(dino_step.networks(state["student"]))
     ours_sd["backbone.masked_embed"] = state["student"][dino_step.MASKED_EMBED]
     theirs_sd = {k: v.detach().numpy() for k, v in student_t.state_dict().items()}
     assert set(ours_sd) == set(theirs_sd)
@@ -78,7 +78,7 @@ def test_one_ibot_step_matches_pytorch():
     assert compared > 0.98 * total and diff < 1e-5
     assert np.abs(grads["backbone.masked_embed"]).max() > 1e-4  # the mask embedding is really trained
     teacher_theirs = {k: v.numpy() for k, v in teacher_t.state_dict().items()}
-    teacher_ours = flax_to_dino.model_to_dino(state["teacher"])
+    teacher_ours = dino_export.model_to_dino(state["teacher"])
     assert set(teacher_ours) == set(teacher_theirs)
     for name, value in teacher_theirs.items():
         np.testing.assert_allclose(teacher_ours[name], value, rtol=3e-7, atol=1e-7, err_msg=name)

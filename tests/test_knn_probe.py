@@ -1,5 +1,6 @@
-"""train/pretrain/knn_probe.py: DINO's weighted k-NN vote (by hand and against a brute-force reference), the frozen patch
-features, the random backbone train.run starts from, and the CLI (JSON with its run record, refusals)."""
+"""train/pretrain/knn.py and knn_probe.py: DINO's weighted k-NN vote (by hand and against a brute-force reference),
+the frozen patch features, the random backbone train.run starts from, and the CLI (JSON with its run record,
+refusals)."""
 
 import json
 import math
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from train.datasets import augment
-from train.pretrain import knn_probe
+from train.pretrain import knn, knn_probe
 from train.datasets import synthetic_voc
 from train.datasets import loader as loader_lib
 from train.datasets.voc import Split
@@ -30,14 +31,14 @@ QUERY = np.array([[1, 0]], np.float32)
     (4, 1.0, [math.e, math.exp(S) + 1, math.exp(-1)], 1),  # every train row votes, the farthest too
 ])
 def test_vote_by_hand(k, temperature, votes, winner):
-    got = knn_probe.knn_votes(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature)
+    got = knn.knn_votes(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature)
     np.testing.assert_allclose(got, [votes], rtol=1e-6)
-    assert knn_probe.knn_predict(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature).tolist() == [winner]
+    assert knn.knn_predict(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature).tolist() == [winner]
 
 
 def test_a_tie_goes_to_the_lowest_class():
     train = np.array([[1, 0], [1, 0]], np.float32)
-    assert knn_probe.knn_predict(train, np.array([2, 1]), QUERY, 3, k=2).tolist() == [1]
+    assert knn.knn_predict(train, np.array([2, 1]), QUERY, 3, k=2).tolist() == [1]
 
 
 def _reference_votes(train, labels, queries, num_classes, k, temperature):
@@ -57,9 +58,9 @@ def test_chunked_votes_equal_the_reference():
     labels = rng.integers(0, 5, size=300).astype(np.int32)
     want = _reference_votes(train, labels, queries, 5, 20, 0.07)
     for chunk in (16, 50, 1024):  # 16: four blocks, the last padded with 14 zero rows
-        got = knn_probe.knn_votes(train, labels, queries, 5, k=20, temperature=0.07, chunk=chunk)
+        got = knn.knn_votes(train, labels, queries, 5, k=20, temperature=0.07, chunk=chunk)
         np.testing.assert_allclose(got, want, rtol=2e-5)
-    assert (knn_probe.knn_predict(train, labels, queries, 5, k=20, chunk=16) == want.argmax(1)).all()
+    assert (knn.knn_predict(train, labels, queries, 5, k=20, chunk=16) == want.argmax(1)).all()
 
 
 @pytest.mark.parametrize("k, temperature, message", [
@@ -68,29 +69,29 @@ def test_chunked_votes_equal_the_reference():
     (2, 0.0, "--temperature must be > 0, got 0.0"),
 ])
 def test_bad_vote_settings_are_refused(k, temperature, message):
-    with pytest.raises(knn_probe.ProbeError, match=f"^{message}$".replace(".", r"\.").replace("(", r"\(")
+    with pytest.raises(knn.ProbeError, match=f"^{message}$".replace(".", r"\.").replace("(", r"\(")
                        .replace(")", r"\)")):
-        knn_probe.knn_votes(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature)
+        knn.knn_votes(TRAIN, LABELS, QUERY, 3, k=k, temperature=temperature)
 
 
 def test_random_backbone_is_the_one_train_run_initialises():
     config = vit.ViTConfig(depth=1)
     model = segmenter.SegmenterConfig(config, heads.HeadConfig("mlp", 7, dim=384))
     want = segmenter.init(jax.random.key(3), model)["backbone"]  # what train.run --init random --seed 3 uses
-    params, got_config = knn_probe.random_backbone(3, 1)
+    params, got_config = knn.random_backbone(3, 1)
     assert got_config == config
     jax.tree.map(np.testing.assert_array_equal, params, want)
 
 
 def test_features_are_unit_patch_tokens_of_labelled_patches():
-    params, config = knn_probe.random_backbone(0, 1)
+    params, config = knn.random_backbone(0, 1)
     rng = np.random.default_rng(1)
     images = tuple(rng.integers(0, 256, size=(40, 40, 3), dtype=np.uint8) for _ in range(3))
     labels = [rng.integers(0, 4, size=(40, 40)).astype(np.int32) for _ in range(3)]
     labels[1][:20] = -1  # the top half ignored: at 32 px its patch rows 0 and 1 drop out
     split = Split("x", images, tuple(labels), ("a", "b", "c"))
     resized = np.stack([augment.resize(im, lab, 32)[0] for im, lab in zip(images, labels)])  # (3, 32, 32, 3)
-    grid = np.asarray(knn_probe.patch_features(params, resized, config))
+    grid = np.asarray(knn.patch_features(params, resized, config))
     assert grid.shape == (3, 4, 4, 384)
     np.testing.assert_allclose(np.linalg.norm(grid, axis=-1), 1.0, rtol=1e-5)
     normalised = ((resized / 255.0 - preprocess.IMAGENET_MEAN) / preprocess.IMAGENET_STD).astype(np.float32)
@@ -98,7 +99,7 @@ def test_features_are_unit_patch_tokens_of_labelled_patches():
     np.testing.assert_allclose(grid, tokens / np.linalg.norm(tokens, axis=-1, keepdims=True), atol=2e-5)
     loader = loader_lib.Loader(1)
     try:
-        feats, got = knn_probe.split_features(params, config, split, 32, loader, batch_size=2)
+        feats, got = knn.split_features(params, config, split, 32, loader, batch_size=2)
     finally:
         loader.close()
     targets = np.stack([augment.targets(lab, 32) for lab in labels])  # (3, 4, 4)

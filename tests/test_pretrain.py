@@ -29,7 +29,7 @@ TINY = ["--init", "random", "--preset", "cpu", "--blocks", "1", "--global-size",
 @pytest.fixture(scope="module")
 def cli(tmp_path_factory):
     """`python -m MODULE ARGS` sharing XLA's persistent cache (later processes skip compiling the same step)."""
-    cache = str(tmp_path_factory.mktemp("xla_cache"))
+    cache = os.environ["JAX_COMPILATION_CACHE_DIR"]  # the suite's one cache (tests/conftest.py)
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 

@@ -115,7 +115,7 @@ def _margins(track, run, scene="lane"):
 @needs_sim
 def test_privileged_driver_drives_a_clean_lap_each_way(sim, track):
     policy = PrivilegedPolicy(track)
-    result = ev.evaluate(policy, "lane", outer=1, inner=1, sim=sim, observe=observe)
+    result = ev.evaluate(policy, "lane", outer=1, inner=1, sim=sim, observe=observe, latency_frames=1)
     for run in result["runs"]:
         assert run["completed"] == 1 and run["minor"] == 0 and run["major"] == 0, run["events"]
         assert _margins(track, run).min() > 0.02  # no body corner within 2 cm of a line
@@ -129,11 +129,14 @@ def test_offset_driver_is_charged_minors_each_way(sim, track, offset):
     """7 cm towards the white (+) or the yellow (-) line puts a wheel on it within the first straight."""
     policy = PrivilegedPolicy(track, offset=offset)
     for d in (+1, -1):
-        run = ev.drive(sim, policy, track, d, 1, observe=observe, max_seconds=8.0)
+        run = ev.drive(sim, policy, track, d, 1, observe=observe, max_seconds=8.0, latency_frames=1)
         lines = [e for e in run["events"] if e["kind"] == "minor" and e["reason"] == "line"]
         assert lines, (offset, d)
         off = ev._off_centre(track, d, lines[0]["x"], lines[0]["z"])  # + = right of the lane centre
-        assert (off > 0) == (offset > 0) and abs(off) > 0.05  # over the line it was pushed towards
+        # over the line it was pushed towards: a corner reaches a line middle (13 cm from the lane centre) with
+        # the body's centre 6.5 cm off centre, less with yaw; 4 cm leaves room for the yaw a busy CPU cannot add
+        # (the hold is pinned to one frame)
+        assert (off > 0) == (offset > 0) and abs(off) > 0.04
 
 
 @needs_sim
@@ -144,7 +147,8 @@ def test_privileged_driver_is_clean_on_the_held_out_obstacle_map():
     assert [t[2] for t in held.tiles].count("right") == 1
     with simclient.SimClient(name, 160, 120) as s:
         policy = PrivilegedPolicy(held, obstacles=s.objects())
-        result = ev.evaluate(policy, "obstacles", outer=1, inner=1, sim=s, observe=observe, map_name=name)
+        result = ev.evaluate(policy, "obstacles", outer=1, inner=1, sim=s, observe=observe, map_name=name,
+                             latency_frames=1)
     assert result["map"] == name
     for run in result["runs"]:
         assert run["completed"] == 1 and run["minor"] == 0 and run["major"] == 0, run["events"]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from results import render
+from results import render, table_i
 from cli import run_record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +89,12 @@ def test_every_result_says_where_it_came_from(path):
         return
     assert re.fullmatch(r"[0-9a-f]{40}", rec["commit"]), rec["commit"]
     module = re.fullmatch(r"python -m ([\w.]+)( .*)?", rec["command"]).group(1)
-    assert (ROOT / (module.replace(".", "/") + ".py")).is_file(), module
+    path = module.replace(".", "/")
+    runs_now = (ROOT / (path + ".py")).is_file() or (ROOT / path / "__main__.py").is_file()
+    # a module moved since (nav/bench/, train/pretrain/, ...): it was there at the commit the record names
+    ran_then = subprocess.run(["git", "cat-file", "-e", f"{rec['commit']}:{path}.py"], cwd=ROOT,
+                              capture_output=True).returncode == 0
+    assert runs_now or ran_then, module
     if "provenance" in rec:  # transcribed: the commit it came from must exist in this repository's history
         assert rec["provenance"].startswith("transcribed from README at commit " + rec["commit"][:7])
         proc = subprocess.run(["git", "cat-file", "-e", rec["commit"]], cwd=ROOT, capture_output=True)
@@ -164,7 +169,7 @@ def test_peer_table_compares_with_the_fastest_f32_peer_and_openvinos_default():
                              share_of_bf16_matmul=0.31),
            "torch": fw(0.05), "torch-compile": fw(0.03, torch="2.13.0+cpu"), "onnxruntime": fw(0.025, onnxruntime="1.32.0"),
            "openvino-f32": fw(0.04), "openvino": fw(0.01, openvino="2026.4.1-1-x", openvino_precision="bf16")}
-    lines = render._peer_table([row, {"model": "ViT 3 blocks", "resolution": 240, "vitjax": fw(0.1)}])
+    lines = table_i.peer_table([row, {"model": "ViT 3 blocks", "resolution": 240, "vitjax": fw(0.1)}])
     assert len(lines) == 6  # blank, sentence, blank, header, rule, one row (the row without peers is left out)
     assert "ONNX Runtime 1.32.0" in lines[1] and "OpenVINO 2026.4.1 (its default precision here: bf16)" in lines[1]
     assert lines[5] == ("| ViT 1 block | 240 | 50.0 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from train.pretrain import knn_probe
+from train.pretrain import knn, knn_probe
 from train.pretrain import ssl_compare
 from train.datasets import synthetic_voc
 from vitjax import segmenter, vit
@@ -72,7 +72,7 @@ def test_json_holds_both_backbones_head_and_knn(compared):
 def test_the_probes_see_the_backbones_the_head_runs_trained_on(compared, ssl):
     """The head phase freezes the backbone: each run's exported backbone is the one its k-NN probe used."""
     base, _, _ = compared
-    random_params, _ = knn_probe.random_backbone(0, 1)
+    random_params, _ = knn.random_backbone(0, 1)
     for name, want in (("random", random_params), ("ssl", ssl[1])):
         got = segmenter.load(base / "runs" / name).params["backbone"]
         jax.tree.map(np.testing.assert_array_equal, got, want)
@@ -120,7 +120,7 @@ def test_eval_data_scores_both_probes_on_every_split_pooled(data, ssl, tmp_path,
     assert "--eval-data" in capsys.readouterr().out
     rec = json.loads((tmp_path / "c.json").read_text())
     assert rec["eval_data"] == {"data": str(extra), "splits": "train+val+test", "images": 4}
-    from train import evaluate, steps
+    from train import scoring, steps
     from train.datasets import voc as voc_dataset
     from train.datasets import loader as loader_lib
 
@@ -128,10 +128,10 @@ def test_eval_data_scores_both_probes_on_every_split_pooled(data, ssl, tmp_path,
     pooled = ssl_compare.pooled_splits(extra, names)
     loader = loader_lib.Loader(1)
     try:
-        want = knn_probe.probe(ssl[1], vit.ViTConfig(depth=1), voc_dataset.load_split(data, "train"), pooled, 32,
-                               len(names), loader, k=5)
+        want = knn.probe(ssl[1], vit.ViTConfig(depth=1), voc_dataset.load_split(data, "train"), pooled, 32,
+                         len(names), loader, k=5)
         model = segmenter.load(tmp_path / "runs" / "random")
-        head = evaluate.evaluate(model.params, model.config, pooled, 32, loader, steps.Placement.create(1))
+        head = scoring.evaluate(model.params, model.config, pooled, 32, loader, steps.Placement.create(1))
     finally:
         loader.close()
     got = rec["ssl"]["eval_data"]

@@ -28,7 +28,7 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cli(tmp_path_factory):
     """Runs `python -m train.run ARGS`; the processes share XLA's persistent cache (later ones skip compiling)."""
-    cache = str(tmp_path_factory.mktemp("xla_cache"))
+    cache = os.environ["JAX_COMPILATION_CACHE_DIR"]  # the suite's one cache (tests/conftest.py)
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return lambda *args: _cli(env, *args)

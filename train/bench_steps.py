@@ -65,7 +65,8 @@ def torch_stepper(phase, blocks, images, labels):
     backbone = VisionTransformer(depth=blocks)
     head = mlp_head(HEAD.widths)
     params = list(head.parameters()) + (list(backbone.parameters()) if phase == "finetune" else [])
-    opt = torch.optim.Adam(params, 1e-3) if phase == "head" else torch.optim.AdamW(params, 1e-4)
+    lr = steps.LR[phase]  # the paper's, as the JAX steps use
+    opt = torch.optim.Adam(params, lr) if phase == "head" else torch.optim.AdamW(params, lr)
     mean = torch.from_numpy(preprocess.IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.from_numpy(preprocess.IMAGENET_STD).view(1, 3, 1, 1)
     x = (torch.from_numpy(np.array(images)).permute(0, 3, 1, 2).float() / 255 - mean) / std

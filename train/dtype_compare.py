@@ -5,8 +5,8 @@
 
 Runs `python -m train.run --data DATA --init INIT --preset P [settings] --out RUNS/float32` and the same with
 `--compute-dtype bfloat16 --out RUNS/bfloat16` (train/steps.py: bf16 matmul inputs, float32 accumulation, float32
-master weights and optimiser state), in this process, one after the other, with the same seed, data order and
-initial weights. Writes one JSON (the run record, then per dtype the per-epoch curve of train.run's metrics.jsonl,
+master weights and optimiser state), each in a child process, one after the other, with the same seed, data order
+and initial weights. Writes one JSON (the run record, then per dtype the per-epoch curve of train.run's metrics.jsonl,
 the test scores at the best validation epoch and the median step time per phase; then "bf16_over_f32": the step
 time ratios and the test score differences) and prints a table. RUNS/float32 and RUNS/bfloat16 must not exist yet
 (a run is never reused or overwritten); --json is replaced only when this command wrote it. Everything is checked
@@ -21,11 +21,10 @@ import sys
 from pathlib import Path
 
 from train import run_config
-from train.pretrain import knn_probe
-from train import run as run_lib
-from train.pretrain.ssl_compare import SCORES, CompareError, head_result
+from train.run_comparison import SCORES, CompareError, head_result, train_run
 from vitjax.atomic_dir import check_output
 from cli.exit_codes import EXIT_REFUSED
+from cli.results_json import check_json, write_json
 
 MODULE = "train.dtype_compare"
 DTYPES = ("float32", "bfloat16")
@@ -65,7 +64,7 @@ def check_runs(args) -> dict:
         if out.exists():
             raise CompareError(f"--runs {args.runs}: {out} already exists; choose another --runs (runs are not reused)")
         check_output(out, overwrite=False, inputs=[("--data", args.data)], flag="--runs")
-        cfgs[dtype] = run_config.resolve(run_config.parser(run_lib.__doc__).parse_args(run_argv(args, dtype)))
+        cfgs[dtype] = run_config.resolve(run_config.parser("train.run's settings").parse_args(run_argv(args, dtype)))
     return cfgs
 
 
@@ -105,12 +104,12 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     inputs = [("--data", args.data)] + ([("--init", Path(args.init))] if args.init not in (None, "random") else [])
     try:
-        knn_probe.check_json(args.json, MODULE, inputs)
+        check_json(args.json, MODULE, inputs)
         cfgs = check_runs(args)
         report = {"data": str(args.data), "runs": str(args.runs),
                   "settings": run_config.trained_with(cfgs["float32"])}
         for dtype in DTYPES:
-            code = run_lib.main(run_argv(args, dtype))
+            code = train_run(run_argv(args, dtype))
             if code:
                 raise CompareError(f"the {dtype} run ({args.runs / dtype}) stopped with exit code {code} (its error "
                                    "is above)")
@@ -119,7 +118,7 @@ def main(argv=None) -> int:
                              "test": {k: scores[k] for k in SCORES} | {"epoch": scores["epoch"]},
                              "training": scores["training"] or {}}
         report["bf16_over_f32"] = compare(report)
-        knn_probe.write_json(args.json, report, MODULE, argv, inputs)
+        write_json(args.json, report, MODULE, argv, inputs)
     except ValueError as e:  # CompareError, ConfigError, DatasetError
         print(f"dtype_compare: error: {e}", file=sys.stderr)
         return EXIT_REFUSED

@@ -22,11 +22,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from train.datasets import labelme as labelme_import
+from train.datasets import sim_dataset
 from train.datasets import voc_writer
 from vitjax.atomic_dir import check_output
 from cli.exit_codes import EXIT_REFUSED
-
-SIM_MAPS = ("vitjax_loop", "vitjax_obstacles")  # `sim`'s default maps: a plain loop and one with obstacles
 
 
 def inputs_of(args) -> list[tuple[str, Path]]:
@@ -49,8 +48,6 @@ def run_labelme(args) -> dict:
 
 
 def run_sim(args) -> dict:
-    from train import sim_dataset  # imports the simulator client only for this subcommand
-
     return sim_dataset.generate(args)
 
 
@@ -59,7 +56,7 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="source", required=True)
     sim = sub.add_parser("sim", help="render a labelled dataset in the Duckietown simulator")
     sim.add_argument("--n", type=int, default=100, help="number of frames")
-    sim.add_argument("--maps", nargs="+", default=list(SIM_MAPS))
+    sim.add_argument("--maps", nargs="+", default=list(sim_dataset.SIM_MAPS))
     sim.add_argument("--resolution", type=int, default=480, help="camera frame height; width is 4/3 of it")
     sim.add_argument("--poses", choices=("drift", "lane"), default="drift",
                      help="drift: half the frames off course (up to 16 cm, 0.7 rad); lane: near the lane centre "

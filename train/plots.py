@@ -17,7 +17,7 @@ CLASS_COLOURS = voc_colormap()  # (256, 3) RGB per class id, the project's label
 SERIES_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40)]  # RGB
 
 
-def _panel(series: dict, title: str, boundaries, size=(640, 300)) -> np.ndarray:
+def panel(series: dict, title: str, boundaries, size=(640, 300)) -> np.ndarray:
     """One line chart, RGB uint8 (H, W, 3). series: {name: (xs, ys)}."""
     w, h = size
     left, right, top, bottom = 60, 20, 30, 35
@@ -68,8 +68,8 @@ def curves(records: list[dict], path) -> Path:
     def col(key):
         return xs, [r.get(key, float("nan")) for r in records]
 
-    top = _panel({"train loss": col("train_loss"), "val loss": col("val_loss")}, "NLL per epoch", boundaries)
-    bottom = _panel({"val mAcc": col("val_macc"), "val mIoU": col("val_miou"), "val F1": col("val_f1")},
+    top = panel({"train loss": col("train_loss"), "val loss": col("val_loss")}, "NLL per epoch", boundaries)
+    bottom = panel({"val mAcc": col("val_macc"), "val mIoU": col("val_miou"), "val F1": col("val_f1")},
                     "validation (head | finetune)", boundaries)
     path = Path(path)
     cv2.imwrite(str(path), np.concatenate([top, bottom])[:, :, ::-1])

@@ -42,28 +42,19 @@ import numpy as np
 
 from tqdm import tqdm
 
-from train import checkpoints, evaluate, plots, run_config, run_lock, run_metrics, steps
+from train import checkpoints, plots, run_config, run_lock, run_metrics, steps
+from train.scoring import evaluate
 from train.datasets import augment
 from train.datasets import voc as voc_dataset
 from train.datasets import loader as loader_lib
 from vitjax import backbones, heads, preprocess, resnet, segmenter, store
 from cli.exit_codes import EXIT_REFUSED
+from vitjax.atomic_dir import write_whole
 from vitjax.execution import Execution
 from vitjax.resolution import check_resolution
 
 REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError, run_metrics.MetricsError,
            run_lock.RunInUse)
-
-
-def truncate(entries, config, blocks):
-    """A ViT's first `blocks` blocks (the final norm kept); a ResNet cut has a fixed depth and stays whole."""
-    if not backbones.is_vit(config) or blocks is None or blocks == config.depth:
-        return entries, config
-    if blocks > config.depth:
-        raise run_config.ConfigError(f"--blocks {blocks}: the backbone has only {config.depth} blocks")
-    params = entries["backbone"]
-    params = dict(params, blocks={str(i): params["blocks"][str(i)] for i in range(blocks)})
-    return {"backbone": params}, dataclasses.replace(config, depth=blocks)
 
 
 def _check_arch(cfg: run_config.RunConfig, config, where) -> None:
@@ -90,14 +81,14 @@ def initial_params(cfg: run_config.RunConfig, num_classes: int, warn: bool = Tru
         if model.config.head != head_cfg:
             raise run_config.ConfigError(f"--init {path}: its head {model.config.head} differs from {head_cfg}")
         entries = {k: v for k, v in model.params.items() if k != "head"}
-        entries, config = truncate(entries, model.config.backbone, cfg.blocks)
+        entries, config = backbones.truncate(entries, model.config.backbone, cfg.blocks, run_config.ConfigError)
         return {**entries, "head": model.params["head"]}, segmenter.SegmenterConfig(config, head_cfg), \
             f"run {path}"
     if not path.is_dir():
         raise run_config.ConfigError(f"--init {path}: no such directory (a backbone dir, a run dir, or random)")
     entries, config = backbones.load(path)
     _check_arch(cfg, config, f"--init {path}")
-    entries, config = truncate(entries, config, cfg.blocks)
+    entries, config = backbones.truncate(entries, config, cfg.blocks, run_config.ConfigError)
     if cfg.phase == "finetune" and warn:
         print("train.run: warning: --phase finetune from a backbone starts with an untrained head; the paper "
               "finetunes from the best head checkpoint (--init RUN_DIR of a head run)", file=sys.stderr)
@@ -206,21 +197,6 @@ def resume_points(cfg, params) -> tuple[dict, list, list]:
     return start, aside, warnings
 
 
-def write_whole(path: Path, write) -> None:
-    """write(tmp) then rename over `path`: a failed write (a full disk) keeps the previous file, never half of one.
-    The temporary name keeps the suffix, from which cv2 picks the image format."""
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        if not tmp.is_file():  # cv2.imwrite reports a failed write only by returning False
-            raise OSError(f"cannot write {path} (is the disk full?)")
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OSError(e.errno, e.strerror, str(path)) if e.strerror else e
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _export(out: Path, params, model_cfg, class_names, cfg, source: dict) -> None:
     """RUN/model for vitjax.load; replaced whole or kept (the store writes a temporary sibling first)."""
     try:
@@ -278,8 +254,8 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
         train_loss = float(np.mean(jax.device_get(losses)))
         train_s = time.perf_counter() - t0
         bar.close()
-        val = evaluate.evaluate(state["params"], model_cfg, data["val"], cfg.resolution, loader, place,
-                                cfg.batch_size, eval_step)
+        val = evaluate(state["params"], model_cfg, data["val"], cfg.resolution, loader, place, cfg.batch_size,
+                       eval_step)
         record = {"phase": phase, "epoch": epoch, "train_loss": train_loss, "val_loss": val["loss"],
                   "val_macc": val["macc"], "val_miou": val["miou"], "val_f1": val["f1"], "val_acc": val["acc"],
                   "step_s": train_s / n_steps, "patches_per_s": n_steps * patches / train_s,
@@ -349,8 +325,8 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
                                        start[phase])
             _export(out, params, model_cfg, class_names, cfg, {"run": str(out), "phase": phase, "epoch": best["epoch"],
                                                                "val_macc": best["val_macc"], "init": source})
-        test, shown = evaluate.evaluate(jax.device_put(params), model_cfg, data["test"], cfg.resolution, loader,
-                                        place, cfg.batch_size, keep=6)
+        test, shown = evaluate(jax.device_put(params), model_cfg, data["test"], cfg.resolution, loader, place,
+                               cfg.batch_size, keep=6)
     finally:
         loader.close()
     test |= {"split": "test", "resolution": cfg.resolution, "phase": best["phase"], "epoch": best["epoch"]}

@@ -1,50 +1,36 @@
 """The settings of a training run: one dataclass from which the CLI flags, the paper defaults and the presets derive.
 
-Each `RunConfig` field is spelled once, with its default (the paper's recipe) and its help text; `parser()` builds
-the flags from the fields, `PAPER` reads the defaults off them, and `PRESETS` only lists overrides, checked
-against the fields at import. `--preset cpu` changes only the defaults of flags not given explicitly. RUN/config.json
-is `dataclasses.asdict(RunConfig)` plus a record of the model and versions; `--resume` reads it back strictly
-(`read`: valid JSON, every field present with its type and an allowed value, nothing unknown; each problem is one
-line naming the field). Its "out" is where the run was created, kept for the record and for older code that reads
-the file: a resumed run lives where --out points now (the directory may have been moved or copied since).
+Each `RunConfig` field is spelled once, with its default (the paper's recipe; its learning rates are train/steps.py's
+`LR`, the optimisers' own) and its help text; `parser()` builds the flags from the fields, `PAPER` reads the
+defaults off them, and `PRESETS` only lists overrides, checked against the fields at import. `--preset cpu` changes
+only the defaults of flags not given explicitly. RUN/config.json is `dataclasses.asdict(RunConfig)` plus a record
+of the model and versions; `--resume` reads it back strictly (`read`: valid JSON, every field present with its type
+and an allowed value, nothing unknown; each problem is one line naming the field). Its "out" is where the run was
+created, kept for the record and for older code that reads the file: a resumed run lives where --out points now
+(the directory may have been moved or copied since).
+
+The machinery (flags, presets, the strict read, --resume's rules, the atomic write) is cli/settings.py's, shared
+with train.pretrain's settings; train.run's own is here: the value rules (`check`), the fields added since runs
+were first written (`ADDED_FIELDS`), the model record --resume compares, and --blocks' rule for a CNN backbone.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import types
-import typing
 from pathlib import Path
 
+from cli import settings
+from cli.settings import ConfigError, flag, record as _record, setting as _setting
+from train import steps
 from vitjax import backbones
 from vitjax.resnet import ARCHS as CNN_ARCHS
 from vitjax.resolution import resolution_error
 
-_MISSING = dataclasses.MISSING
 ARCHS = ("vit", *CNN_ARCHS)
 # Fields added after runs were first written: a config.json without one reads as this value (what those runs had).
 ADDED_FIELDS = {"arch": None, "compute_dtype": None}
-
-
-def _setting(default=_MISSING, *, help: str, choices: tuple | None = None, resumable: bool = False):
-    """A training setting: it gets a --flag. No default = required unless --resume (the paper fixes no value).
-
-    resumable: --resume may change it (where the data lives, host threads), as neither alters the results.
-    """
-    return dataclasses.field(default=default, metadata={"setting": True, "help": help, "choices": choices,
-                                                        "resumable": resumable})
-
-
-def _record(default=_MISSING, *, help: str):
-    """Kept in config.json but no setting: its flag is written by hand in parser() (it is not a training knob)."""
-    return dataclasses.field(default=default, metadata={"setting": False, "help": help})
-
-
-class ConfigError(ValueError):
-    """A bad combination of flags; the message is one line."""
+INFO_KEYS = ("model", "versions")  # written to config.json for the record, not settings
 
 
 # kw_only: settings without a default (data, init) may sit among those with one, in config.json's key order.
@@ -64,8 +50,9 @@ class RunConfig:
     epoch_size: int = _setting(1000, help="images per epoch, drawn with replacement")
     batch_size: int = _setting(1, help="split over the devices when divisible")
     resolution: int = _setting(480, help="square training input, a multiple of 8")
-    lr_head: float = _setting(1e-3, help="Adam learning rate of the head phase")
-    lr_finetune: float = _setting(1e-4, help="AdamW (weight decay 0.01) learning rate of the finetune phase")
+    lr_head: float = _setting(steps.LR["head"], help="Adam learning rate of the head phase")
+    lr_finetune: float = _setting(steps.LR["finetune"], help="AdamW (weight decay 0.01) learning rate of the "
+                                  "finetune phase")
     compute_dtype: str | None = _setting(None, choices=("bfloat16",),
                                          help="matmul inputs of the train steps (default float32); master weights, "
                                               "optimiser and accumulation stay float32, validation runs in float32")
@@ -86,45 +73,6 @@ class RunConfig:
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in ADDED_FIELDS or v != ADDED_FIELDS[k]}
 
 
-FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
-SETTINGS = tuple(name for name, f in FIELDS.items() if f.metadata["setting"])
-REQUIRED = tuple(name for name in SETTINGS if FIELDS[name].default is _MISSING)  # unless --resume
-PAPER = types.MappingProxyType({name: FIELDS[name].default for name in SETTINGS if name not in REQUIRED})
-RESUMABLE = tuple(name for name in SETTINGS if FIELDS[name].metadata["resumable"])  # the rest: from config.json
-INFO_KEYS = ("model", "versions")  # written to config.json for the record, not settings
-
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def flag_type(name: str) -> type:
-    """The field's annotation without its `| None`: what argparse converts the flag's text to."""
-    hint = typing.get_type_hints(RunConfig)[name]
-    return next(t for t in typing.get_args(hint) if t is not type(None)) if typing.get_args(hint) else hint
-
-
-def add_passthrough(parser: argparse.ArgumentParser, names) -> None:
-    """train.run's flags `names` on another command's parser (default None: not given, train.run decides)."""
-    for name in names:
-        field = FIELDS[name]
-        parser.add_argument(flag(name), type=flag_type(name), choices=field.metadata["choices"], default=None,
-                            help=f"train.run's: {field.metadata['help']}")
-
-
-def check_preset(name: str, overrides: dict) -> None:
-    """A preset may change only settings that have a paper default, with values of the field's type."""
-    for key, value in overrides.items():
-        if key not in PAPER:
-            raise ConfigError(f"preset {name!r}: {key!r} is not a setting with a default (one of {', '.join(PAPER)})")
-        kind = flag_type(key)
-        if not isinstance(value, kind) or isinstance(value, bool):
-            raise ConfigError(f"preset {name!r}: {key} = {value!r} is not {kind.__name__}")
-        choices = FIELDS[key].metadata["choices"]
-        if choices and value not in choices:
-            raise ConfigError(f"preset {name!r}: {key} = {value!r} is not one of {choices}")
-
-
 # cpu: trains on the bundled simulator dataset in a few minutes on a small CPU, 3 blocks at 128x128 (256 patches).
 # sim: the closed-loop driver, ViT-1 at 240x240 (900 patches) on a made simulator set (train.make_dataset sim
 # --n 3000), the paper's head and both phases, 15,000 steps: about 30 minutes on a 2-core CPU (head steps ~35 ms,
@@ -133,49 +81,28 @@ PRESETS = {
     "cpu": {"resolution": 128, "blocks": 3, "epochs_head": 5, "epochs_finetune": 2, "epoch_size": 200},
     "sim": {"resolution": 240, "blocks": 1, "epochs_head": 5, "epochs_finetune": 10, "epoch_size": 1000},
 }
-for _name, _overrides in PRESETS.items():
-    check_preset(_name, _overrides)  # a typo in a preset fails at import, not silently at train time
+SCHEMA = settings.Schema(RunConfig, prog="python -m train.run", presets=PRESETS, added=ADDED_FIELDS,
+                         info_keys=INFO_KEYS)  # checks the presets: a typo in one fails at import
+FIELDS = SCHEMA.fields
+SETTINGS = SCHEMA.settings
+REQUIRED = SCHEMA.required  # unless --resume
+PAPER = SCHEMA.defaults
+RESUMABLE = SCHEMA.resumable  # the rest: from config.json
+check_preset = SCHEMA.check_preset
 
 
-def _help(name: str) -> str:
-    f = FIELDS[name]
-    if f.default is _MISSING:
-        return f"{f.metadata['help']} (required unless --resume)"
-    if f.default is None:  # the help text says what None means (e.g. blocks: all)
-        return f.metadata["help"]
-    return f"{f.metadata['help']} (default: {f.default})"
+def flag_type(name: str) -> type:
+    """The field's annotation without its `| None`: what argparse converts the flag's text to."""
+    return SCHEMA.flag_type(name)
+
+
+def add_passthrough(parser: argparse.ArgumentParser, names) -> None:
+    """train.run's flags `names` on another command's parser (default None: not given, train.run decides)."""
+    SCHEMA.add_flags(parser, names, help=lambda name: f"train.run's: {FIELDS[name].metadata['help']}")
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train.run", description=doc.split("\n")[0])
-    for name in SETTINGS:
-        # default None: resolve() tells a flag given explicitly from one left to the preset or the paper
-        p.add_argument(flag(name), type=flag_type(name), choices=FIELDS[name].metadata["choices"], default=None,
-                       help=_help(name))
-    shown = "; ".join(f"{n}: " + " ".join(f"{flag(k)} {v}" for k, v in o.items()) for n, o in PRESETS.items())
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help=f"{FIELDS['preset'].metadata['help']}: {shown}")
-    p.add_argument("--out", required=True, type=str, help=FIELDS["out"].metadata["help"])
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
-    p.add_argument("--kill-at-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL itself
-    return p
-
-
-def _type_name(kinds) -> str:
-    return " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
-
-
-def _check_type(path: Path, name: str, value) -> None:
-    """A config.json value must have its field's type (an int where a float goes: other JSON writers spell 1.0 as 1)."""
-    hint = typing.get_type_hints(RunConfig)[name]
-    kinds = typing.get_args(hint) or (hint,)
-    ok = any(value is None if k is type(None) else
-             isinstance(value, (int, float) if k is float else k) and not isinstance(value, bool) for k in kinds)
-    if not ok:
-        raise ConfigError(f"{path}: field {name!r} is {value!r}, not {_type_name(kinds)} (edited?)")
-    choices = FIELDS[name].metadata.get("choices") or (tuple(PRESETS) if name == "preset" else None)
-    if choices and value is not None and value not in choices:
-        raise ConfigError(f"{path}: field {name!r} is {value!r}, not one of {', '.join(map(repr, choices))}")
+    return SCHEMA.parser(doc)
 
 
 def check_model_record(path, record) -> None:
@@ -219,31 +146,9 @@ def read(path) -> tuple[dict, dict]:
     """RUN/config.json -> (settings by field name, the info record {"model", "versions"}), checked strictly.
 
     Refused, naming the field: unreadable, not JSON (e.g. truncated), not an object, an unknown or a missing field,
-    a value of the wrong type or outside its choices. The info record is checked by its user (check_model_record)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"cannot read {path}: {e.strerror or e}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path} is not valid JSON (not UTF-8 text; damaged?)") from None
-    try:
-        saved = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{path} is not valid JSON (truncated or edited?): {e.msg} at line {e.lineno} "
-                          f"column {e.colno}") from None
-    if not isinstance(saved, dict):
-        raise ConfigError(f"{path} is not a JSON object of settings (edited?)")
-    unknown = [k for k in saved if k not in FIELDS and k not in INFO_KEYS]
-    if unknown:
-        raise ConfigError(f"{path}: unknown field {unknown[0]!r} (edited? the fields are {', '.join(FIELDS)})")
-    saved = {**ADDED_FIELDS, **saved}
-    missing = [k for k in FIELDS if k not in saved]
-    if missing:
-        raise ConfigError(f"{path}: field {missing[0]!r} is missing (edited?)")
-    for name in FIELDS:
-        _check_type(path, name, saved[name])
-    return {k: saved[k] for k in FIELDS}, {k: saved[k] for k in INFO_KEYS if k in saved}
+    a value of the wrong type, not finite or outside its choices (cli/settings.py). The info record is checked by
+    its user (check_model_record)."""
+    return SCHEMA.read(path)
 
 
 def check(cfg: RunConfig, spell=flag) -> None:
@@ -260,37 +165,27 @@ def check(cfg: RunConfig, spell=flag) -> None:
         raise ConfigError(f"{spell('blocks')} must be 1..12, got {cfg.blocks}")
 
 
+def _check_saved(path: Path, cfg: RunConfig) -> None:
+    """A resumed run's settings as config.json holds them: refused naming the file and the field."""
+    try:
+        check(cfg, spell=lambda name: f"field {name!r}")
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e} (edited?)") from None
+    message = resolution_error(cfg.resolution, f"{path}: field 'resolution'")
+    if message:
+        raise ConfigError(message)
+
+
 def resolve(args: argparse.Namespace) -> RunConfig:
     """Flags -> RunConfig: from config.json with --resume, else explicit flags > preset > paper defaults.
 
     A resumed run's `out` is --out as given, not config.json's "out" (where the run was created)."""
-    out = Path(args.out)
-    given = {k: v for k, v in vars(args).items() if v is not None and k in SETTINGS + ("preset",)}
+    cfg = SCHEMA.resolve(args, check_saved=_check_saved, out=str(Path(args.out)))
     if args.resume:
-        path = out / "config.json"
-        if not path.is_file():
-            raise ConfigError(f"--resume: {path} does not exist (nothing to resume)")
-        extra = sorted(set(given) - set(RESUMABLE))
-        if extra:
-            raise ConfigError(f"--resume takes its settings from {path}; do not pass {', '.join(map(flag, extra))}")
-        saved, _ = read(path)
-        cfg = RunConfig(**saved | {k: given[k] for k in RESUMABLE if k in given} | {"out": str(out)})
-        try:
-            check(cfg, spell=lambda name: f"field {name!r}")
-        except ConfigError as e:
-            raise ConfigError(f"{path}: {e} (edited?)") from None
-        message = resolution_error(cfg.resolution, f"{path}: field 'resolution'")
-        if message:
-            raise ConfigError(message)
         return cfg
-    if (out / "config.json").exists():
-        raise ConfigError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
-    if any(name not in given for name in REQUIRED):
-        raise ConfigError(f"{' and '.join(map(flag, REQUIRED))} are required (or --resume with an existing --out)")
-    cfg = RunConfig(out=str(out), **dict(PAPER) | PRESETS.get(args.preset, {}) | given)
     arch = cfg.arch if cfg.init == "random" else backbones.arch_in(cfg.init)
     if arch in CNN_ARCHS:  # a ResNet cut has a fixed depth: a preset's --blocks does not apply to it
-        if "blocks" in given:
+        if args.blocks is not None:
             raise ConfigError(f"--blocks keeps ViT blocks; the {arch} backbone is used whole (drop --blocks)")
         cfg = dataclasses.replace(cfg, blocks=None)
     check(cfg)
@@ -303,13 +198,6 @@ def random_backbone(cfg: RunConfig) -> backbones.Config:
 
 
 def write(cfg: RunConfig, info: dict) -> None:
-    """RUN/config.json: the settings, plus `info` ({"model": ..., "versions": ...}) for the record. Written to a
-    temporary sibling and renamed, so a failed write (a full disk) leaves no half file."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path, tmp = out / "config.json", out / ".config.json.tmp"
-    try:
-        tmp.write_text(json.dumps(cfg.to_json() | info, indent=2) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """RUN/config.json: the settings, plus `info` ({"model": ..., "versions": ...}) for the record; written whole
+    or not at all (a full disk leaves no half file)."""
+    settings.write_json(Path(cfg.out) / settings.CONFIG_FILE, cfg.to_json() | info)

@@ -4,7 +4,7 @@
              adds "batch_stats", its BatchNorm running statistics)
     state  = {"params": params, "opt": optax state}
 
-Phases (REFERENCE.md "Segmentation model and training"):
+Phases (the authors' training recipe):
     head      Adam(1e-3) on the head; the backbone is frozen twice over: `optax.transforms.selective_transform`
               gives it zero updates, and `stop_gradient` in the loss means no backbone gradient is computed
               (XLA drops the backbone's backward pass: the step costs one forward + the head's backward).

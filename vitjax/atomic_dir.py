@@ -2,7 +2,8 @@
 
 `atomic_directory` builds a directory under a temporary sibling and renames it into place; `atomic_file` does
 the same for one file. An existing output is either left untouched or replaced whole; a reader never sees a
-half-written one.
+half-written one. `write_whole` is the plain file writer for a directory the caller already holds (a locked run
+directory): no overwrite rule, and the temporary keeps the suffix (cv2 picks the image format from it).
 
 The overwrite rule (`check_output`, used by every writer and by the CLIs before their work starts):
 - an output is never an input of the same command, never contains one and never lies inside one (compared
@@ -294,3 +295,18 @@ def atomic_file(out_file, *, overwrite: bool = False, owner: Owner | None = None
         raise
     finally:
         os.close(fd)
+
+
+def write_whole(path: Path, write) -> None:
+    """write(tmp) then rename over `path`: a failed write (a full disk) keeps the previous file, never half of one.
+    The temporary name keeps the suffix, from which cv2 picks the image format."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        if not tmp.is_file():  # cv2.imwrite reports a failed write only by returning False
+            raise OSError(f"cannot write {path} (is the disk full?)")
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(path)) if e.strerror else e
+    finally:
+        tmp.unlink(missing_ok=True)

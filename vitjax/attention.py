@@ -48,7 +48,7 @@ def balanced_blocks(n: int, chunk: int) -> tuple[int, int]:
     return n_blocks, -(-n // n_blocks)
 
 
-def _to_blocks(x, n_blocks, size):
+def to_blocks(x, n_blocks, size):
     """(B, H, N, ...) -> (n_blocks, B, H, size, ...) along the query axis, zero-padded at the end."""
     b, h, n, *rest = x.shape
     x = jnp.pad(x, [(0, 0), (0, 0), (0, n_blocks * size - n)] + [(0, 0)] * len(rest))
@@ -82,7 +82,7 @@ def _chunked_heads(qh, kh, vh, chunk, precision, dtype):
     n_blocks, size = balanced_blocks(n, chunk)
     if n_blocks == 1:
         return _block_forward(qh, kh, vh, precision, dtype)
-    out, lse = jax.lax.map(lambda qi: _block_forward(qi, kh, vh, precision, dtype), _to_blocks(qh, n_blocks, size))
+    out, lse = jax.lax.map(lambda qi: _block_forward(qi, kh, vh, precision, dtype), to_blocks(qh, n_blocks, size))
     return _from_blocks(out, n), _from_blocks(lse, n)
 
 
@@ -122,7 +122,7 @@ def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
     if n_blocks == 1:
         (dk, dv), dq = block((zeros, zeros), (qh, d_out, lse, delta))
         return dq, dk, dv
-    xs = tuple(_to_blocks(x, n_blocks, size) for x in (qh, d_out, lse, delta))
+    xs = tuple(to_blocks(x, n_blocks, size) for x in (qh, d_out, lse, delta))
     (dk, dv), dq = jax.lax.scan(block, (zeros, zeros), xs)
     return _from_blocks(dq, n), dk, dv
 

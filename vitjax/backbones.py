@@ -120,6 +120,19 @@ def shapes(config: Config) -> dict:
     return entries(resnet.variable_shapes(config), config)
 
 
+def truncate(entries: dict, config: Config, blocks: int | None, error: type[Exception] = ValueError,
+             name: str = "the backbone") -> tuple[dict, Config]:
+    """A ViT's first `blocks` blocks (the final norm kept); a ResNet cut has a fixed depth and stays whole.
+    More blocks than the ViT has raises `error` (the caller's own type), the message naming `name`."""
+    if not is_vit(config) or blocks is None or blocks == config.depth:
+        return entries, config
+    if blocks > config.depth:
+        raise error(f"--blocks {blocks}: {name} has only {config.depth} blocks")
+    params = entries["backbone"]
+    params = dict(params, blocks={str(i): params["blocks"][str(i)] for i in range(blocks)})
+    return {"backbone": params}, dataclasses.replace(config, depth=blocks)
+
+
 def param_count(tree: dict) -> int:
     """Trainable backbone parameters of a segmenter tree (running statistics are not parameters)."""
     return param_tree.param_count(tree["backbone"])

@@ -5,7 +5,7 @@ with torchvision's module names so that conversion is a rename and a transpose (
     variables = model.init(key, images)            # {"params": ..., "batch_stats": ...}
     features = model.apply(variables, images)      # (B, H/8, W/8, 512), eval mode (running statistics)
 
-Cuts (REFERENCE.md, "CNN baselines of Table I"):
+Cuts (the paper's CNN baselines of Table I, as the authors' code builds them):
 - cnn24: conv1, bn1, relu, maxpool, layer1 (3 bottlenecks), layer2 (4): stride 8, 512 channels, the last
   ReLU removed.
 - cnn32: the same, then layer3[0], layer3[1] (stride 16, 1024 channels, the last ReLU removed), then

@@ -5,10 +5,11 @@ an ONNX export of the same reference model run by ONNX Runtime and by OpenVINO (
     .venv/bin/pip install -e '.[bench]'      # the peers' packages (onnx, onnxruntime, openvino), pinned
 
 Every peer runs the authors' per-frame pipeline around the network, as the eager PyTorch row does: cv2 resize,
-numpy normalise, the network, the numpy controller. The network is `convert.torch_reference`'s ViT with the
-project's MLP head and an argmax (or a ResNet-50 cut of convert.torch_resnet_reference with the same head), a
-ViT's position embedding resized once for the input size (what an exported model has to do: the ONNX graph has
-a fixed input shape), built from the same seed as the eager row (nav/bench/models.py).
+numpy normalise, the network, the numpy controller (nav/bench/pipelines.py's pipeline_peer around `runner` here).
+The network is `convert.torch_reference`'s ViT with the project's MLP head and an argmax (or a ResNet-50 cut of
+convert.torch_resnet_reference with the same head), a ViT's position embedding resized once for the input size
+(what an exported model has to do: the ONNX graph has a fixed input shape), built from the same seed as the eager
+row (nav/bench/models.py).
 - torch.compile: `torch.compile(model)` (inductor, default mode), run under `torch.no_grad`.
 - ONNX Runtime: `torch.onnx.export` (opset 17, the TorchScript exporter), CPU provider, all graph optimisations,
   intra-op threads = torch's thread count.
@@ -22,8 +23,6 @@ from __future__ import annotations
 import tempfile
 import warnings
 from pathlib import Path
-
-import numpy as np
 
 from nav.bench import models as bench_models
 
@@ -141,21 +140,3 @@ def runner(peer: str, model, r: int, threads: int, argmax: bool = True):
         raise ValueError(f"unknown peer {peer!r}, expected one of {PEERS}")
     run.tmp = tmp  # the ONNX file lives as long as the runner (OpenVINO may map it)
     return run, info | {"onnx_opset": ONNX_OPSET}
-
-
-def pipeline_peer(peer: str, model, r: int, frame, control, mean, std):
-    """The per-frame pipeline of nav.bench's PyTorch row with the network run by `peer`:
-    (run one frame, one 2048^2 f32 torch matmul, info)."""
-    import cv2
-    import torch
-
-    net, info = runner(peer, model, r, torch.get_num_threads())
-    g = r // 8
-
-    def run():
-        x = cv2.resize(frame, (r, r), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
-        x = np.ascontiguousarray(((x - mean) / std).transpose(2, 0, 1)[None])  # (1, 3, R, R)
-        return control(np.asarray(net(x)).reshape(g, g))
-
-    a = torch.randn(2048, 2048)
-    return run, lambda: a @ a, info | {"threads": torch.get_num_threads()}

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nav.bench import cli as bench
 from nav.bench import models as bench_models
+from nav.bench import pipelines
 from vitjax import attention, execution as execution_lib, matmul, vit
 from cli import run_record
 from cli.exit_codes import EXIT_REFUSED
@@ -76,7 +76,7 @@ def attention_matmuls(q, k, v, chunk, dtype):
 
     if n_blocks == 1:
         return block(q)
-    return jax.lax.map(block, attention._to_blocks(q, n_blocks, size))
+    return jax.lax.map(block, attention.to_blocks(q, n_blocks, size))
 
 
 def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int, rounds: int) -> dict:
@@ -144,8 +144,8 @@ def _step(depth, r, compute_dtype, chunk):
     cfg = bench_models.segmenter_config(depth)
     model = segmenter.Segmenter(segmenter.init(jax.random.key(0), cfg), cfg, CLASS_NAMES, r, {})
     model = dataclasses.replace(model, execution=execution_lib.Execution(attention_chunk=chunk))
-    pilot = nav.pilot(model, task=bench.CONTROL.task, resolution=r, compute_dtype=compute_dtype)
-    frame, phi = jax.device_put(bench._frame()), nav.initial_state()
+    pilot = nav.pilot(model, task=pipelines.CONTROL.task, resolution=r, compute_dtype=compute_dtype)
+    frame, phi = jax.device_put(pipelines.frame()), nav.initial_state()
     return lambda: jax.block_until_ready(nav.step(pilot, frame, phi))
 
 

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository root
 NAME = "standin"
 
 
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="steady driving measured for the latency")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args(argv)
-    from vitjax import run_record  # the command, commit and machine beside the numbers
+    from cli import run_record  # the command, commit and machine beside the numbers
 
     with TemporaryDirectory() as tmp:
         result = measure(args, Path(tmp))

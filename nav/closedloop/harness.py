@@ -8,6 +8,7 @@ recovery, latency) in full.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import statistics
@@ -16,7 +17,7 @@ import time
 import numpy as np
 
 from nav.closedloop import infractions as inf
-from sim.client import MAPS_DIR, SimClient
+from sim.client import MAPS_DIR, SimClient, SimError
 
 SCENES = {"lane": "vitjax_loop", "obstacles": "vitjax_obstacles"}  # the maps the training frames come from
 HELD_OUT = {"lane": "vitjax_heldout", "obstacles": "vitjax_heldout_obstacles"}  # no training frame comes from these
@@ -41,92 +42,171 @@ def drive(sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, la
     -> {'direction', 'laps': [{'lap', 'minor', 'major', 'time', 'mean_abs_dist', 'line_seconds' (time with a
     corner over a line)}], 'completed', 'events' (line excursions carry their 'seconds'),
     'trajectory', 'policy_s', 'sim_step_s', 'hold_frames'}."""
-    sim.reset(seed=0)
-    start = _clear_start(sim, track, direction, _first_straight(track))
-    frame, info, _ = _place(sim, track, direction, start)
-    policy.reset()
-    policy(frame)  # warm-up: compilation is not latency
-    policy.reset()
-    progress = inf.Progress(track, direction, track.project(*info["pos"])[0])
-    minor = inf.MinorDetector(track, direction, allow_yellow=scene == "obstacles")
-    major = inf.MajorDetector(contact_is_minor=scene == "obstacles")
-    events, trajectory, lap_rows = [], [[*info["pos"], info["angle"]]], []  # trajectory: [x, z, angle]
-    call_s, step_s, holds = [], [], []
-    steps, lap_start, abs_dist, n_dist, over_line = 0, 0.0, 0.0, 0, 0  # over_line: frames over a line
-    pending = (0.0, 0.0)
-    limit_steps = int(max_seconds * frame_rate * laps)
+    episode = Episode(sim, policy, track, direction, laps, scene, frame_rate, latency_frames, delay, max_seconds,
+                      observe)
+    episode.start()
+    while episode.running:
+        command, hold = episode.command()
+        for _ in range(hold):
+            if episode.step(command):  # a major (the robot was put back) or the last lap done
+                break
+    return episode.finish()
 
-    def lap():  # the lap an event belongs to (before the start line when reversing: the first)
-        return min(laps - 1, max(0, progress.laps))
 
-    while progress.laps < laps and steps < limit_steps:
-        if observe is not None:
-            observe(policy, info)
+@dataclasses.dataclass
+class LapTally:
+    """What the lap under way has gathered: when it started, the summed |distance| from the lane centre over
+    the on-road frames, and the frames with a corner over a line."""
+
+    start_t: float = 0.0
+    abs_dist: float = 0.0
+    n_dist: int = 0
+    over_line: int = 0
+
+    def row(self, index, events, t, frame_rate) -> dict:
+        """The lap's row of drive()'s 'laps', ending at time t."""
+        return _lap_row(index, events, t - self.start_t, self.abs_dist, self.n_dist, self.over_line / frame_rate)
+
+
+class Episode:
+    """One drive(): the robot going round `track` in `direction` for `laps` laps, and all it is charged on the way.
+
+    start() puts it on the start line and warms the policy up; command() asks the policy for the next command
+    and how many frames it is held (the policy's compute time); step() runs one simulator frame under it and
+    checks that frame (progress, distance from the lane centre, lines, majors, laps), calling recover() after a
+    major; finish() closes the unfinished lap and returns drive()'s dict."""
+
+    def __init__(self, sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, latency_frames=None,
+                 delay=False, max_seconds=150.0, observe=None):
+        self.sim, self.policy, self.track, self.direction, self.laps = sim, policy, track, direction, laps
+        self.frame_rate, self.latency_frames, self.delay, self.observe = frame_rate, latency_frames, delay, observe
+        self.limit_steps = int(max_seconds * frame_rate * laps)
+        self.minor = inf.MinorDetector(track, direction, allow_yellow=scene == "obstacles")
+        self.major = inf.MajorDetector(contact_is_minor=scene == "obstacles")
+        self.progress = self.frame = self.info = None  # set by start()
+        self.events, self.trajectory, self.lap_rows = [], [], []  # trajectory: [x, z, angle], None at a recovery
+        self.call_s, self.step_s, self.holds = [], [], []  # policy call and simulator step seconds, frames held
+        self.steps, self.tally = 0, LapTally()
+        self.pending = (0.0, 0.0)  # with delay: the command applied next
+
+    def start(self) -> None:
+        """Reset the simulator, place the robot on the start line, warm the policy up (compilation is not latency)."""
+        self.sim.reset(seed=0)
+        start = _clear_start(self.sim, self.track, self.direction, _first_straight(self.track))
+        self.frame, self.info, _ = _place(self.sim, self.track, self.direction, start)
+        self.policy.reset()
+        self.policy(self.frame)
+        self.policy.reset()
+        self.progress = inf.Progress(self.track, self.direction, self.track.project(*self.info["pos"])[0])
+        self.trajectory.append([*self.info["pos"], self.info["angle"]])
+
+    @property
+    def running(self) -> bool:
+        return self.progress.laps < self.laps and self.steps < self.limit_steps
+
+    def command(self):
+        """The policy's answer to the newest frame, timed -> (the command to apply, frames to hold it)."""
+        if self.observe is not None:
+            self.observe(self.policy, self.info)
         t0 = time.perf_counter()
-        v, omega, _ = policy(frame)
-        call_s.append(time.perf_counter() - t0)
+        v, omega, _ = self.policy(self.frame)
+        self.call_s.append(time.perf_counter() - t0)
         if not (math.isfinite(v) and math.isfinite(omega)):
             v, omega = 0.0, 0.0  # fail-safe, as the robot loop
-        k = latency_frames or max(1, round(statistics.median(call_s[-20:]) * frame_rate))
-        holds.append(k)
-        command, pending = (pending, (v, omega)) if delay else ((v, omega), pending)
-        for _ in range(k):
-            t1 = time.perf_counter()
-            frame, info = sim.step(*command)
-            step_s.append(time.perf_counter() - t1)
-            steps += 1
-            t = steps / frame_rate
-            x, z = info["pos"]
-            trajectory.append([round(x, 4), round(z, 4), round(info["angle"], 4)])
-            if info["on_road"]:
-                progress.update(track.project(x, z)[0])
-            if info["on_road"] and (off := _off_centre(track, direction, x, z)) is not None:
-                abs_dist, n_dist = abs_dist + abs(off), n_dist + 1
-            was_open = minor.open
-            if info["on_road"] and minor.update(t, x, z, info["angle"]):
-                events.append({"kind": "minor", "reason": "line", "t": t, "x": x, "z": z, "lap": lap()})
-            elif was_open is not None and minor.open is None:  # excursion over: how long it lasted
-                [e for e in events if e["reason"] == "line"][-1]["seconds"] = round(t - was_open, 2)
-            over_line += minor.open is not None
-            reason = major.update(t, info, progress.value)
-            if reason == "contact":
-                events.append({"kind": "minor", "reason": "contact", "t": t, "x": x, "z": z,
-                               "lap": lap()})
-            elif reason:
-                if minor.open is not None:  # this excursion ends in a major: not also a minor
-                    minor.cancel()
-                    open_minor = [e for e in events if e["kind"] == "minor" and e["reason"] == "line"]
-                    open_minor[-1]["cancelled"] = True
-                frame, info, pose = _place(sim, track, direction, progress.s + direction * AHEAD)
-                progress.update(track.project(*info["pos"])[0])
-                events.append({"kind": "major", "reason": reason, "t": t, "x": x, "z": z,
-                               "lap": lap(), "recovered_to": list(pose)})
-                trajectory += [None, [*info["pos"], info["angle"]]]
-                policy.reset()
-                major.restart(t, progress.value)
-                pending = (0.0, 0.0)
-                break
-            while len(lap_rows) < min(progress.laps, laps):  # a lap just completed
-                lap_rows.append(_lap_row(len(lap_rows), events, t - lap_start, abs_dist, n_dist,
-                                         over_line / frame_rate))
-                lap_start, abs_dist, n_dist, over_line = t, 0.0, 0, 0
-                if minor.open is not None and len(lap_rows) < laps:
-                    # an excursion ends at the lap line: still over it, the robot is charged again in the
-                    # new lap (else riding the line for whole laps is charged for the first only)
-                    [e for e in events if e["reason"] == "line"][-1]["seconds"] = round(t - minor.open, 2)
-                    minor.end()
-            if progress.laps >= laps:
-                break
-    if len(lap_rows) < laps and steps:  # time limit: the unfinished lap is reported as such
-        lap_rows.append(dict(_lap_row(len(lap_rows), events, steps / frame_rate - lap_start, abs_dist, n_dist,
-                                      over_line / frame_rate), unfinished=True))
-    return {"direction": "outer" if direction > 0 else "inner", "laps": lap_rows, "target": laps,
-            "completed": min(progress.laps, laps), "progress_m": progress.value,
-            "minor": sum(r["minor"] for r in lap_rows), "major": sum(r["major"] for r in lap_rows),
-            "events": events, "trajectory": trajectory, "steps": steps,
-            "policy_s": statistics.median(call_s) if call_s else None,
-            "sim_step_s": statistics.median(step_s) if step_s else None,
-            "hold_frames": statistics.median(holds) if holds else None}
+        hold = self.latency_frames or max(1, round(statistics.median(self.call_s[-20:]) * self.frame_rate))
+        self.holds.append(hold)
+        if not self.delay:
+            return (v, omega), hold
+        command, self.pending = self.pending, (v, omega)
+        return command, hold
+
+    def step(self, command) -> bool:
+        """One simulator frame under `command`, checked. True: stop holding it (a major put the robot back, or
+        the last lap is done)."""
+        t1 = time.perf_counter()
+        self.frame, self.info = self.sim.step(*command)
+        self.step_s.append(time.perf_counter() - t1)
+        self.steps += 1
+        t, (x, z) = self.steps / self.frame_rate, self.info["pos"]
+        self.trajectory.append([round(x, 4), round(z, 4), round(self.info["angle"], 4)])
+        self._follow_road(x, z)
+        self._check_lines(t, x, z)
+        reason = self.major.update(t, self.info, self.progress.value)
+        if reason == "contact":
+            self._charge("minor", "contact", t, x, z)
+        elif reason:
+            self.recover(reason, t, x, z)
+            return True
+        self._close_laps(t)
+        return self.progress.laps >= self.laps
+
+    def _follow_road(self, x, z) -> None:
+        """On the road: progress along it, and the distance from the lane centre."""
+        if not self.info["on_road"]:
+            return
+        self.progress.update(self.track.project(x, z)[0])
+        if (off := _off_centre(self.track, self.direction, x, z)) is not None:
+            self.tally.abs_dist, self.tally.n_dist = self.tally.abs_dist + abs(off), self.tally.n_dist + 1
+
+    def _check_lines(self, t, x, z) -> None:
+        """A line excursion starting is a minor; one ending gets its length in seconds."""
+        was_open = self.minor.open
+        if self.info["on_road"] and self.minor.update(t, x, z, self.info["angle"]):
+            self._charge("minor", "line", t, x, z)
+        elif was_open is not None and self.minor.open is None:
+            self._last_line()["seconds"] = round(t - was_open, 2)
+        self.tally.over_line += self.minor.open is not None
+
+    def recover(self, reason, t, x, z) -> None:
+        """A major at (x, z): the open excursion is not also a minor; the robot goes back on the lane centre AHEAD
+        m past its last on-road position, the major is charged, the policy, the stuck clock and a delayed
+        command start afresh."""
+        if self.minor.open is not None:
+            self.minor.cancel()
+            self._last_line()["cancelled"] = True
+        self.frame, self.info, pose = _place(self.sim, self.track, self.direction,
+                                             self.progress.s + self.direction * AHEAD)
+        self.progress.update(self.track.project(*self.info["pos"])[0])
+        self._charge("major", reason, t, x, z, recovered_to=list(pose))
+        self.trajectory += [None, [*self.info["pos"], self.info["angle"]]]
+        self.policy.reset()
+        self.major.restart(t, self.progress.value)
+        self.pending = (0.0, 0.0)
+
+    def _close_laps(self, t) -> None:
+        """Each lap just completed gets its row. An excursion ends at the lap line: still over it, the robot is
+        charged again in the new lap (else riding the line for whole laps is charged for the first only)."""
+        while len(self.lap_rows) < min(self.progress.laps, self.laps):
+            self.lap_rows.append(self.tally.row(len(self.lap_rows), self.events, t, self.frame_rate))
+            self.tally = LapTally(start_t=t)
+            if self.minor.open is not None and len(self.lap_rows) < self.laps:
+                self._last_line()["seconds"] = round(t - self.minor.open, 2)
+                self.minor.end()
+
+    def _charge(self, kind, reason, t, x, z, **extra) -> None:
+        # the lap an event belongs to (before the start line when reversing: the first)
+        lap = min(self.laps - 1, max(0, self.progress.laps))
+        self.events.append({"kind": kind, "reason": reason, "t": t, "x": x, "z": z, "lap": lap, **extra})
+
+    def _last_line(self) -> dict:
+        return [e for e in self.events if e["reason"] == "line"][-1]
+
+    def finish(self) -> dict:
+        """drive()'s result; at the time limit the unfinished lap is reported as such."""
+        if len(self.lap_rows) < self.laps and self.steps:
+            row = self.tally.row(len(self.lap_rows), self.events, self.steps / self.frame_rate, self.frame_rate)
+            self.lap_rows.append(dict(row, unfinished=True))
+        rows = self.lap_rows
+        return {"direction": "outer" if self.direction > 0 else "inner", "laps": rows, "target": self.laps,
+                "completed": min(self.progress.laps, self.laps), "progress_m": self.progress.value,
+                "minor": sum(r["minor"] for r in rows), "major": sum(r["major"] for r in rows),
+                "events": self.events, "trajectory": self.trajectory, "steps": self.steps,
+                "policy_s": _median(self.call_s), "sim_step_s": _median(self.step_s),
+                "hold_frames": _median(self.holds)}
+
+
+def _median(values):
+    return statistics.median(values) if values else None
 
 
 def _off_centre(track, direction, x, z):

@@ -14,8 +14,9 @@ the tile centre, curves as quarter circles of radius 0.5 tile around the corner 
 exit edges.
 
 Painted lines, measured on a 4096x3072 top-down render of both maps (gym-duckietown's 'photos' textures;
-what the camera and the labels see; runs/harness/measure_lines.py, 1.4 mm per pixel, medians over the 10
-+ 14 straight and 8 + 4 curve tiles). Straight tiles (STRAIGHT_LINES): the yellow dashes are not on the
+what the camera and the labels see; `python -m nav.closedloop.painted_lines --size 4096x3072`, 1.4 mm per
+pixel, medians over the 10 + 14 straight and 8 + 4 curve tiles; tests/test_painted_lines.py re-measures
+and checks these constants). Straight tiles (STRAIGHT_LINES): the yellow dashes are not on the
 tile axis but 0.013 tile (7.6 mm) right of it (of the outer direction), the white middles at +0.457 and
 -0.463, so the outer lane is 0.444 tile wide and the inner one 0.476. Curves bulge outward: the middles of
 the yellow and far-white lines and the near white (its lane-side edge minus half the 0.078-tile tape) lie at
@@ -68,11 +69,11 @@ class MapError(ValueError):
     """A map file that cannot be turned into one closed loop (one-line message)."""
 
 
-def _left(d):
+def left_of(d):
     return (d[1], -d[0])  # E -> N -> W -> S: +90 degrees, counter-clockwise seen from above
 
 
-def _right(d):
+def right_of(d):
     return (-d[1], d[0])
 
 
@@ -114,7 +115,7 @@ class Track:
         while True:
             kind, d_in = kinds[cell]
             turn = {"curve_left": "left", "curve_right": "right"}.get(kind, "straight")
-            d_out = _left(d_in) if turn == "left" else _right(d_in) if turn == "right" else d_in
+            d_out = left_of(d_in) if turn == "left" else right_of(d_in) if turn == "right" else d_in
             c = np.array([cell[0] + 0.5, cell[1] + 0.5])
             p0, p1 = c - 0.5 * np.array(d_in), c + 0.5 * np.array(d_out)
             t = np.arange(per_tile) / per_tile
@@ -160,7 +161,7 @@ class Track:
         q = a + t[:, None] * ab
         k = int(np.argmin(np.linalg.norm(p - q, axis=1)))
         tangent = ab[k] / lengths[k]
-        u = float(np.dot(p - q[k], _right(tangent)))
+        u = float(np.dot(p - q[k], right_of(tangent)))
         return float(cum[k] + t[k] * lengths[k]), u
 
     def lane_pose(self, s: float, direction: int) -> tuple[float, float, float]:
@@ -203,7 +204,7 @@ class Track:
         _, _, d_in, d_out = self.cells[(cx, cz)]
         c = np.array([cx, cz]) + 0.5
         if turn == "straight":
-            return (float(np.dot(p - c, _right(d_in))), STRAIGHT_LINES["yellow"],
+            return (float(np.dot(p - c, right_of(d_in))), STRAIGHT_LINES["yellow"],
                     STRAIGHT_LINES["white_right"], STRAIGHT_LINES["white_left"])
         o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)  # the corner the road turns around
         v = p - o
@@ -230,7 +231,7 @@ class Track:
                 cx, cz, turn = self.tiles[index]
                 _, _, d_in, d_out = self.cells[(cx, cz)]
                 if turn == "straight":
-                    normal = np.array(_right(d_in), float)
+                    normal = np.array(right_of(d_in), float)
                 else:  # radial: outward for a left turn, inward for a right one
                     o = np.array([cx, cz]) + 0.5 - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)
                     normal = (q - o) / np.linalg.norm(q - o) * (1 if turn == "left" else -1)
@@ -257,7 +258,7 @@ class Track:
             if turn == "straight":
                 t = np.linspace(-0.5, 0.5, 2)[:, None] * np.array(d_in)
                 for name in out:
-                    out[name].append((c + t + STRAIGHT_LINES[name] * np.array(_right(d_in))) * self.tile_size)
+                    out[name].append((c + t + STRAIGHT_LINES[name] * np.array(right_of(d_in))) * self.tile_size)
                 continue
             o = c - 0.5 * np.array(d_in) + 0.5 * np.array(d_out)
             phi = np.radians(np.arange(0.0, 90.5, 1.0))

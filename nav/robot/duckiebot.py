@@ -41,7 +41,7 @@ import numpy as np
 
 from nav.robot.frame_sources import SourceError, SourceLost
 from nav.robot.duckiebot_flags import DEFAULT_PORT
-from nav.robot.kinematics import Kinematics
+from nav.robot.kinematics import FIELDS, Kinematics
 
 CAMERA_TOPIC = ("sensor", "camera", "front_center", "jpeg")
 WHEELS_TOPIC = ("actuator", "wheels", "base", "pwm_filtered")
@@ -299,3 +299,22 @@ def describe(e: BaseException, link: DuckiebotLink) -> str:
         return f"cannot connect to {link.host}:{link.port}"
     text = " ".join(str(e).split())[:160]
     return text if isinstance(e, ConnectionError) and text else f"{type(e).__name__}: {text}"
+
+
+def open_link(spec: str, args, log):
+    """The DuckiebotLink for `--source duckiebot:NAME` and nav.run's flags (nav/robot/duckiebot_flags.py);
+    SourceError (one line) if it fails."""
+    name = spec.partition(":")[2]
+    if not name or "/" in name:
+        raise SourceError(f"--source {spec!r}: give the robot's name, duckiebot:NAME")
+    for flag in ("--reconnect-timeout", "--command-timeout"):
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if not value > 0:
+            raise SourceError(f"{flag} must be positive, got {value}")
+    overrides = {field: getattr(args, field) for field in FIELDS}
+    kin = (Kinematics.from_file(args.calibration, **overrides) if args.calibration
+           else Kinematics.with_overrides(Kinematics(), **overrides))
+    host = args.host or f"{name}.local"
+    log(f"connecting to the Duckiebot {name} at {host}:{args.port}; {kin}")
+    return DuckiebotLink(name, host, args.port, kin, reconnect_timeout=args.reconnect_timeout,
+                         command_timeout=args.command_timeout, log=log)

@@ -1,9 +1,10 @@
-"""nav.run's flags for `--source duckiebot:NAME`, and opening the robot link from them.
+"""nav.run's flags for `--source duckiebot:NAME` (nav/robot/duckiebot.py's open_link opens the robot from them).
 
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --host vitbot.local --calibration vitbot.yaml
 
 Kept apart from nav/robot/duckiebot.py so that `nav.run --help` and usage errors stay quick: this module imports only
-the kinematics; the SDK, OpenCV and JAX load when a robot is actually opened.
+the kinematics; the link (OpenCV, and the SDK when it connects) loads when a robot is actually opened. The link's
+default port lives here and nav/robot/duckiebot.py imports it, never the other way round.
 """
 
 from __future__ import annotations
@@ -25,24 +26,3 @@ def add_arguments(parser) -> None:
                    help="give up (exit 1) after this many seconds without the robot (default 10)")
     g.add_argument("--command-timeout", type=float, default=1.0,
                    help="the link stops the wheels when the loop sends nothing this long (default 1)")
-
-
-def open_link(spec: str, args, log):
-    """The DuckiebotLink for `--source duckiebot:NAME` and nav.run's flags; SourceError (one line) if it fails."""
-    from nav.robot.duckiebot import DuckiebotLink
-    from nav.robot.frame_sources import SourceError
-
-    name = spec.partition(":")[2]
-    if not name or "/" in name:
-        raise SourceError(f"--source {spec!r}: give the robot's name, duckiebot:NAME")
-    for flag in ("--reconnect-timeout", "--command-timeout"):
-        value = getattr(args, flag[2:].replace("-", "_"))
-        if not value > 0:
-            raise SourceError(f"{flag} must be positive, got {value}")
-    overrides = {field: getattr(args, field) for field in FIELDS}
-    kin = (Kinematics.from_file(args.calibration, **overrides) if args.calibration
-           else Kinematics.with_overrides(Kinematics(), **overrides))
-    host = args.host or f"{name}.local"
-    log(f"connecting to the Duckiebot {name} at {host}:{args.port}; {kin}")
-    return DuckiebotLink(name, host, args.port, kin, reconnect_timeout=args.reconnect_timeout,
-                         command_timeout=args.command_timeout, log=log)

@@ -181,6 +181,14 @@ def open_source(spec: str):
     raise SourceError(f"--source {spec!r} is not sim[:MAP], a camera index, a video file or a folder of images")
 
 
+def read_frame(path) -> np.ndarray:
+    """One image file -> (H, W, 3) uint8 RGB; ValueError (one line) if it cannot be read as an image."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"cannot read an image from {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def check_frame(frame, expected_shape) -> str | None:
     """Why a frame must not be driven on, or None if it is fine."""
     if not isinstance(frame, np.ndarray):

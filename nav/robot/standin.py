@@ -29,7 +29,7 @@ from pathlib import Path
 
 CAMERA_TOPIC = "sensor/camera/front_center/jpeg"  # as nav/robot/duckiebot.py and duckietown-sdk's DB21J
 WHEELS_TOPIC = "actuator/wheels/base/pwm_filtered"
-DEFAULT_FRAME = Path(__file__).resolve().parent / "assets" / "duckietown_frame.jpg"
+DEFAULT_FRAME = Path(__file__).resolve().parents[1] / "assets" / "duckietown_frame.jpg"  # nav/assets
 
 
 class StandIn:

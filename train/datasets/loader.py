@@ -40,7 +40,7 @@ def _eval_sample(split: Split, index: int, resolution: int):
     return img, aug.targets(split.labels[index], resolution)  # straight from the full-size mask
 
 
-def _batched(pool, jobs, batch_size: int, ahead: int):
+def batched(pool, jobs, batch_size: int, ahead: int):
     """Run `jobs` (callables returning tuples of arrays) on `pool`, keeping up to `ahead` batches in flight; yield
     the tuples' elements stacked, batch by batch, in order."""
     pending = collections.deque()
@@ -74,12 +74,12 @@ class Loader:
             (lambda i=int(i), k=k: _train_sample(split, i, resolution, seed, epoch, k, cfg))
             for k, i in enumerate(idx[:n])
         ]
-        return _batched(self.pool, jobs, batch_size, self.ahead)
+        return batched(self.pool, jobs, batch_size, self.ahead)
 
     def eval_batches(self, split, resolution, batch_size):
         """Every sample once, in file order; the last batch may be smaller."""
         jobs = [(lambda i=i: _eval_sample(split, i, resolution)) for i in range(len(split))]
-        return _batched(self.pool, jobs, batch_size, self.ahead)
+        return batched(self.pool, jobs, batch_size, self.ahead)
 
     def close(self):
         self.pool.shutdown(wait=True, cancel_futures=True)

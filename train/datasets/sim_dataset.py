@@ -22,6 +22,7 @@ from train.datasets import voc_writer
 from vitjax.classes import CLASS_ID
 from vitjax.resolution import resolution_error
 
+SIM_MAPS = ("vitjax_loop", "vitjax_obstacles")  # `sim`'s default maps: a plain loop and one with obstacles
 # --poses NAME -> ((max lateral offset m, max heading error rad, share of the frames), ...)
 POSE_SPREADS = {"drift": ((0.05, 0.25, 0.5), (0.16, 0.7, 0.5)),  # on course, drifting
                 "lane": ((0.08, 0.35, 1.0),)}

@@ -29,7 +29,6 @@ line on stderr and exit code 2; --out belongs to one process at a time (train/ru
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -51,10 +50,9 @@ from train.pretrain import schedules as dino_schedules
 from train.datasets import loader as loader_lib
 from train import run_metrics
 from train.checkpoints import LatestCheckpoint
-from train.run import write_whole
 from train.steps import Placement
-from vitjax import dino_head, dino_model, store, vit
-from vitjax.atomic_dir import OutputRefused, check_output
+from vitjax import backbones, dino_head, dino_model, store, vit
+from vitjax.atomic_dir import OutputRefused, check_output, write_whole
 from cli.exit_codes import EXIT_REFUSED
 from vitjax.execution import Execution
 
@@ -83,12 +81,9 @@ def initial_backbone(cfg) -> tuple[dict | None, vit.ViTConfig, str]:
     if not path.is_dir():
         raise pretrain_config.ConfigError(f"--init {path}: no such directory (a backbone directory, or random)")
     params, config = vit.load(path)
-    if cfg.blocks is None or cfg.blocks == config.depth:
-        return params, config, f"backbone {path}"
-    if cfg.blocks > config.depth:
-        raise pretrain_config.ConfigError(f"--blocks {cfg.blocks}: the backbone {path} has only {config.depth} blocks")
-    params = dict(params, blocks={str(i): params["blocks"][str(i)] for i in range(cfg.blocks)})  # norm kept
-    return params, dataclasses.replace(config, depth=cfg.blocks), f"backbone {path}"
+    entries, config = backbones.truncate({"backbone": params}, config, cfg.blocks, pretrain_config.ConfigError,
+                                         f"the backbone {path}")
+    return entries["backbone"], config, f"backbone {path}"
 
 
 def model_of(cfg, vit_cfg: vit.ViTConfig) -> dino_step.DinoModel:
@@ -128,7 +123,7 @@ def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multi
     masks = mask_config(cfg)
     jobs = [(lambda k=k, i=int(i): sample(frames[i], multicrop.sample_rng(cfg.seed, epoch, k), crops, masks, patch))
             for k, i in enumerate(order)]
-    return loader_lib._batched(pool_loader.pool, jobs, cfg.batch_size, pool_loader.ahead)
+    return loader_lib.batched(pool_loader.pool, jobs, cfg.batch_size, pool_loader.ahead)
 
 
 def write_curves(out: Path, records: list[dict]) -> None:
@@ -137,7 +132,7 @@ def write_curves(out: Path, records: list[dict]) -> None:
     names = CURVES + tuple(k for k in PATCH_CURVES if all(k in r for r in records))
     data = {"epoch": epochs} | {k: [r[k] for r in records] for k in names}
     write_whole(out / "curves.json", lambda p: p.write_text(json.dumps(data, indent=1) + "\n"))
-    panels = [plots._panel({name: (epochs, data[key])}, title, []) for key, name, title in
+    panels = [plots.panel({name: (epochs, data[key])}, title, []) for key, name, title in
               (("loss", "loss", "DINO loss per epoch"), ("teacher_temp", "teacher temp", "teacher temperature"),
                ("momentum", "momentum", "teacher EMA momentum"))]
     write_whole(out / "curves.png", lambda p: cv2.imwrite(str(p), np.concatenate(panels)[:, :, ::-1]))
@@ -153,13 +148,13 @@ def export(out: Path, state, model: dino_step.DinoModel, cfg, epochs: int, sourc
         dino_model.save(out / "dino", host, model.vit, model.head, epochs, record, overwrite=True)
     written = ["backbone/", "dino/"]
     try:
-        from convert import flax_to_dino
+        from convert import dino_export
         import torch  # noqa: F401
     except ImportError:
         print("train.pretrain: note: torch is not installed: no checkpoint.pth (python -m convert.flax_to_dino "
               f"--dino {out / 'dino'} --out FILE.pth writes it where torch is)", file=sys.stderr)
         return written
-    flax_to_dino.export(out / "dino", out / "checkpoint.pth", overwrite=True)
+    dino_export.export(out / "dino", out / "checkpoint.pth", overwrite=True)
     return written + ["checkpoint.pth"]
 
 

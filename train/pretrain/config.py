@@ -2,32 +2,30 @@
 
 `--preset cpu` changes the defaults of the flags not given explicitly (a 3-block ViT-S/8 on small crops, a small
 head, a few epochs: minutes on a laptop CPU). RUN/config.json is the dataclass as JSON; `--resume` reads it back
-strictly (every field present with its type, nothing unknown: one line naming the problem otherwise).
+strictly (every field present with its type, nothing unknown: one line naming the problem otherwise). The machinery
+(flags, presets, the strict read, --resume's rules, the atomic write) is cli/settings.py's, shared with train.run's
+settings; what is train.pretrain's own is here: the dataclass, the presets, the value rules (`check`) and the
+fields added since runs were first written (`ADDED_FIELDS`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import typing
 from pathlib import Path
 
+from cli import settings
+from cli.settings import ConfigError, flag, record, setting as _s
 
-class ConfigError(ValueError):
-    """A bad flag value or config.json; the message is one line."""
-
-
-def _s(default=dataclasses.MISSING, help: str = "", resumable: bool = False):
-    return dataclasses.field(default=default, metadata={"help": help, "resumable": resumable})
+RANGE = ("MIN", "MAX")  # the metavar of a (min, max) pair
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class PretrainConfig:
     frames: str = _s(help="a folder of images and/or videos, or one video file", resumable=True)
     init: str = _s(help="random, or a backbone dir (python -m convert.dino_to_flax, or a pretraining's backbone/)")
-    blocks: int | None = _s(None, help="ViT blocks: the depth of a random backbone, or keep the first N of --init")
+    blocks: int | None = _s(None, help="ViT blocks: the depth of a random backbone (default 12), or keep the first "
+                            "N of --init (default: all)")
     # DINO head and loss (main_dino.py)
     out_dim: int = _s(65536, help="DINO head output dimension")
     head_hidden: int = _s(2048, help="DINO head hidden width")
@@ -52,8 +50,8 @@ class PretrainConfig:
     global_size: int = _s(224, help="global crop size (px)")
     local_size: int = _s(96, help="local crop size (px)")
     local_crops_number: int = _s(8, help="local crops per image")
-    global_crops_scale: tuple[float, float] = _s((0.4, 1.0), help="global crops' area range")
-    local_crops_scale: tuple[float, float] = _s((0.05, 0.4), help="local crops' area range")
+    global_crops_scale: tuple[float, float] = _s((0.4, 1.0), help="global crops' area range", metavar=RANGE)
+    local_crops_scale: tuple[float, float] = _s((0.05, 0.4), help="local crops' area range", metavar=RANGE)
     # colour augmentation (DataAugmentationDINO's fixed values): a domain whose classes are colours (yellow and
     # white lane markings) may want less colour invariance than ImageNet
     p_jitter: float = _s(0.8, help="probability of colour jitter per view")
@@ -69,68 +67,34 @@ class PretrainConfig:
     # iBOT's masked patch prediction (bytedance/ibot): the dense objective DINO's CLS loss lacks
     patch_loss_weight: float = _s(0.0, help="weight of iBOT's masked patch loss (iBOT: 1.0); 0: DINO alone")
     mask_prob: float = _s(0.5, help="share of global crops masked for the patch loss")
-    mask_ratio: tuple[float, float] = _s((0.1, 0.5), help="masked share of a masked crop's patches")
+    mask_ratio: tuple[float, float] = _s((0.1, 0.5), help="masked share of a masked crop's patches", metavar=RANGE)
     # run
     epoch_size: int = _s(0, help="frames per epoch, drawn without replacement (0: all)")
     video_every: int = _s(10, help="keep every N-th frame of a video", resumable=True)
     bf16: bool = _s(False, help="bf16 matmuls (float32 accumulation)")
     seed: int = _s(0, help="init, data order, augmentations and drop path")
     workers: int = _s(4, help="host threads preparing crops", resumable=True)
-    preset: str | None = _s(None, help="defaults for the flags not given explicitly")
+    preset: str | None = record(None, help="defaults for the flags not given explicitly")
 
 
-FIELDS = {f.name: f for f in dataclasses.fields(PretrainConfig)}
-REQUIRED = tuple(n for n, f in FIELDS.items() if f.default is dataclasses.MISSING)
-# fields added after runs were made: a config.json without them resumes with their defaults (the old behaviour)
-ADDED_FIELDS = ("patch_loss_weight", "mask_prob", "mask_ratio", "p_blur_first", "p_blur_second", "p_blur_local")
-RESUMABLE = tuple(n for n, f in FIELDS.items() if f.metadata["resumable"])
+# fields added after runs were made: a config.json without one reads as the value those runs had (DINO alone, with
+# DataAugmentationDINO's fixed blur probabilities)
+ADDED_FIELDS = {"patch_loss_weight": 0.0, "mask_prob": 0.5, "mask_ratio": (0.1, 0.5), "p_blur_first": 1.0,
+                "p_blur_second": 0.1, "p_blur_local": 0.5}
 # cpu: a 3-block ViT-S/8 on 64 px global and 32 px local crops with a small head: ~1 s a step of 16 images on a
 # 2-core CPU. Every field stays a flag: e.g. --epochs 30 for a longer run.
 PRESETS = {"cpu": {"blocks": 3, "out_dim": 4096, "head_hidden": 512, "bottleneck": 128, "epochs": 10,
                    "batch_size": 16, "warmup_epochs": 1, "global_size": 64, "local_size": 32,
                    "local_crops_number": 4, "workers": 2}}
-
-
-def _hint(name):
-    return typing.get_type_hints(PretrainConfig)[name]
-
-
-def _base(hint):
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return args[0] if args and typing.get_origin(hint) is not tuple else hint
-
-
-for _name, _values in PRESETS.items():  # a typo in a preset fails at import
-    assert set(_values) <= set(FIELDS) - set(REQUIRED), _name
-
-
-def _bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"not a boolean: {text!r}")
+SCHEMA = settings.Schema(PretrainConfig, prog="python -m train.pretrain", presets=PRESETS,
+                         added=ADDED_FIELDS)  # checks the presets: a typo in one fails at import
+FIELDS = SCHEMA.fields
+REQUIRED = SCHEMA.required  # unless --resume
+RESUMABLE = SCHEMA.resumable
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train.pretrain", description=doc.split("\n")[0])
-    for name, f in FIELDS.items():
-        if name == "preset":
-            continue
-        flag, hint = "--" + name.replace("_", "-"), _hint(name)
-        default = "required unless --resume" if f.default is dataclasses.MISSING else f"default: {f.default}"
-        kw = {"default": None, "help": f"{f.metadata['help']} ({default})"}
-        if typing.get_origin(hint) is tuple:
-            p.add_argument(flag, type=float, nargs=2, metavar=("MIN", "MAX"), **kw)
-        elif _base(hint) is bool:
-            p.add_argument(flag, type=_bool, metavar="true|false", **kw)
-        else:
-            p.add_argument(flag, type=_base(hint), **kw)
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None, help=FIELDS["preset"].metadata["help"])
-    p.add_argument("--out", required=True, type=str, help="run directory")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
-    p.add_argument("--kill-at-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL itself
-    return p
+    return SCHEMA.parser(doc)
 
 
 def check(cfg: PretrainConfig) -> None:
@@ -138,11 +102,11 @@ def check(cfg: PretrainConfig) -> None:
                 "video_every", "workers")
     for name in positive:
         if getattr(cfg, name) < 1:
-            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+            raise ConfigError(f"{flag(name)} must be >= 1, got {getattr(cfg, name)}")
     for name in ("local_crops_number", "warmup_epochs", "warmup_teacher_temp_epochs", "freeze_last_layer",
                  "epoch_size", "clip_grad", "drop_path_rate", "lr", "min_lr"):
         if getattr(cfg, name) < 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
+            raise ConfigError(f"{flag(name)} must be >= 0, got {getattr(cfg, name)}")
     if cfg.warmup_epochs > cfg.epochs or cfg.warmup_teacher_temp_epochs > cfg.epochs:
         raise ConfigError(f"the warm-ups ({cfg.warmup_epochs}, {cfg.warmup_teacher_temp_epochs} epochs) must fit in "
                           f"--epochs {cfg.epochs}")
@@ -151,7 +115,7 @@ def check(cfg: PretrainConfig) -> None:
     for name in ("p_jitter", "p_grayscale", "p_solarize", "p_blur_first", "p_blur_second", "p_blur_local",
                  "mask_prob"):
         if not 0 <= getattr(cfg, name) <= 1:
-            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
+            raise ConfigError(f"{flag(name)} must be in [0, 1], got {getattr(cfg, name)}")
     for name in ("brightness", "contrast", "saturation"):
         if getattr(cfg, name) < 0:
             raise ConfigError(f"--{name} must be >= 0, got {getattr(cfg, name)}")
@@ -168,73 +132,31 @@ def check(cfg: PretrainConfig) -> None:
         raise ConfigError("the teacher temperatures must be > 0")
 
 
-def _typed(path, name, value):
-    hint = _hint(name)
-    if typing.get_origin(hint) is tuple:
-        ok = isinstance(value, list) and len(value) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                                 for v in value)
-        return tuple(float(v) for v in value) if ok else _bad(path, name, value)
-    kinds = [k for k in (typing.get_args(hint) or (hint,))]
-    for k in kinds:
-        if k is type(None) and value is None:
-            return None
-        if k is bool and isinstance(value, bool):
-            return value
-        if k in (int, str) and isinstance(value, k) and not isinstance(value, bool):
-            return value
-        if k is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    return _bad(path, name, value)
-
-
-def _bad(path, name, value):
-    raise ConfigError(f"{path}: field {name!r} is {value!r}, not {_hint(name)} (edited?)")
-
-
-def read(path) -> PretrainConfig:
-    path = Path(path)
-    try:
-        saved = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"cannot read {path}: {getattr(e, 'strerror', None) or e}") from None
-    if not isinstance(saved, dict):
-        raise ConfigError(f"{path} is not a JSON object of settings (edited?)")
-    unknown = sorted(set(saved) - set(FIELDS))
-    missing = [n for n in FIELDS if n not in saved and n not in ADDED_FIELDS]
-    if unknown or missing:
-        raise ConfigError(f"{path}: " + (f"unknown field {unknown[0]!r}" if unknown else
-                                         f"field {missing[0]!r} is missing") + " (edited?)")
-    cfg = PretrainConfig(**{n: _typed(path, n, saved[n]) for n in FIELDS if n in saved})
+def _check_saved(path: Path, cfg: PretrainConfig) -> None:
+    """A config.json's settings: refused naming the file (its values are flags' values, named as the flags)."""
     try:
         check(cfg)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e} (edited?)") from None
+
+
+def read(path) -> PretrainConfig:
+    """RUN/config.json -> its settings, checked strictly (cli/settings.py) and by `check`; one line naming the
+    problem otherwise."""
+    values, _ = SCHEMA.read(path)
+    cfg = PretrainConfig(**values)
+    _check_saved(Path(path), cfg)
     return cfg
 
 
 def resolve(args: argparse.Namespace) -> PretrainConfig:
-    """Flags -> config: config.json with --resume (only resumable flags may be given), else flags > preset > defaults."""
-    given = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items()
-             if k in FIELDS and v is not None}
-    path = Path(args.out) / "config.json"
-    if args.resume:
-        extra = sorted(set(given) - set(RESUMABLE))
-        if extra:
-            raise ConfigError(f"--resume takes its settings from {path}; do not pass "
-                              f"{', '.join('--' + e.replace('_', '-') for e in extra)}")
-        return dataclasses.replace(read(path), **given)
-    missing = [n for n in REQUIRED if n not in given]
-    if missing:
-        raise ConfigError(f"{' and '.join('--' + n for n in missing)} required (or --resume with an existing --out)")
-    cfg = PretrainConfig(**PRESETS.get(given.get("preset"), {}) | given)
-    check(cfg)
+    """Flags -> config: config.json with --resume (only resumable flags may be given), else flags > preset >
+    defaults."""
+    cfg = SCHEMA.resolve(args, check_saved=_check_saved)
+    check(cfg)  # the flags given (on --resume: the resumable ones, over values config.json passed with)
     return cfg
 
 
 def write(cfg: PretrainConfig, out: Path) -> None:
-    tmp = out / ".config.json.tmp"
-    try:
-        tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
-        os.replace(tmp, out / "config.json")
-    finally:
-        tmp.unlink(missing_ok=True)
+    """RUN/config.json: every field (tuples as lists), written whole or not at all."""
+    settings.write_json(Path(out) / settings.CONFIG_FILE, dataclasses.asdict(cfg))

@@ -4,7 +4,7 @@
 
 `sim:N` (or `sim`, DEFAULT_FRAMES) renders N camera frames with domain randomisation (lighting, textures, camera
 pose per episode) at the poses of `train.make_dataset sim --poses drift` (train/datasets/sim_dataset.py), frame i on map
-MAPS[i % 2], with the run's --seed, into RUN/sim_frames/ (JPEG quality 95, as make_dataset writes; no labels are
+SIM_MAPS[i % 2], with the run's --seed, into RUN/sim_frames/ (JPEG quality 95, as make_dataset writes; no labels are
 kept). The folder is written whole (a temporary name, then renamed) and reused on --resume, so a resumed run
 reads the very frames the killed one did. Needs the simulator (`bash sim/setup.sh` once).
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 
 from train.pretrain.frames import FrameSourceError
-from train.make_dataset import SIM_MAPS as MAPS
+from train.datasets import sim_dataset
 from train.datasets.voc_writer import JPEG_QUALITY
 
 PREFIX = "sim"
@@ -46,13 +46,12 @@ def ensure(spec: str, out: Path, seed: int) -> Path:
         if have != n:
             raise FrameSourceError(f"{dest} holds {have} frames, not the {n} of --frames {spec} (edited?)")
         return dest
-    from train import sim_dataset  # the simulator client, only when asked for
-
     tmp = out / f".{FOLDER}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)  # a killed render's leftovers (the run directory is locked to us)
     tmp.mkdir()
     try:
-        for _index, stem, rgb, _label in sim_dataset.render_frames(list(MAPS), n, seed, HEIGHT, poses="drift"):
+        frames = sim_dataset.render_frames(list(sim_dataset.SIM_MAPS), n, seed, HEIGHT, poses="drift")
+        for _index, stem, rgb, _label in frames:
             if not cv2.imwrite(str(tmp / f"{stem}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
                 raise FrameSourceError(f"cannot write {tmp / stem}.jpg")

@@ -11,10 +11,10 @@
 For each backbone, `random` (DINO's initialisation with --seed: what train.run --init random starts from) and
 `ssl` (--ssl, a ViT backbone directory such as train.pretrain's RUN/backbone), with --blocks blocks (default: all
 of --ssl's, for both):
-  1. the k-NN patch classifier on frozen features (train/pretrain/knn_probe.py: the train split's labelled patches vote for
+  1. the k-NN patch classifier on frozen features (train/pretrain/knn.py: the train split's labelled patches vote for
      each test patch), at the run's resolution;
   2. `python -m train.run --phase head --preset P --init random|SSL --blocks B --out RUNS/<random|ssl>` with the
-     same seed, data and settings (in this process): the backbone stays frozen, only the head learns; its test
+     same seed, data and settings (a child process): the backbone stays frozen, only the head learns; its test
      metrics are RUNS/<name>/test_metrics.json (best validation epoch).
 --eval-data: a second labelled dataset with the same classes whose every split, pooled, is scored by both probes
 too (the k-NN still votes with --data's train split; each head run's model/ is evaluated at its resolution): the
@@ -32,25 +32,22 @@ import json
 import sys
 from pathlib import Path
 
-from train import evaluate, run_config, steps
-from train.pretrain import knn_probe
+from train import run_config, steps
+from train.pretrain import knn as knn_lib
 from train.datasets import voc as voc_dataset
 from train.datasets import loader as loader_lib
-from train import run as run_lib
+from train.run_comparison import SCORES, CompareError, head_result, train_run
+from train.scoring import evaluate
 from vitjax import segmenter, store
 from vitjax.atomic_dir import check_output
 from cli.exit_codes import EXIT_REFUSED
+from cli.results_json import check_json, write_json
 
 MODULE = "train.pretrain.ssl_compare"
 NAMES = ("random", "ssl")
 # train.run settings passed through to both head runs (the rest comes from --preset and the paper's defaults)
 PASSTHROUGH = ("resolution", "epochs_head", "epoch_size", "batch_size", "lr_head", "head", "seed", "workers")
-SCORES = ("miou", "macc", "f1", "acc", "patches")
 EVAL_SPLITS = ("train", "val", "test")
-
-
-class CompareError(ValueError):
-    """A bad comparison setting; the message is one line."""
 
 
 def parser() -> argparse.ArgumentParser:
@@ -64,9 +61,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(run_config.PRESETS), default="cpu", help="train.run's (default cpu)")
     p.add_argument("--blocks", type=int, default=None, help="ViT blocks of both backbones (default: all of --ssl's)")
     run_config.add_passthrough(p, PASSTHROUGH)
-    p.add_argument("--k", type=int, default=knn_probe.K, help=f"k-NN neighbours (default {knn_probe.K})")
-    p.add_argument("--temperature", type=float, default=knn_probe.TEMPERATURE,
-                   help=f"k-NN vote temperature (default {knn_probe.TEMPERATURE})")
+    p.add_argument("--k", type=int, default=knn_lib.K, help=f"k-NN neighbours (default {knn_lib.K})")
+    p.add_argument("--temperature", type=float, default=knn_lib.TEMPERATURE,
+                   help=f"k-NN vote temperature (default {knn_lib.TEMPERATURE})")
     return p
 
 
@@ -95,18 +92,9 @@ def check_runs(args, blocks: int) -> dict:
         if out.exists():
             raise CompareError(f"--runs {args.runs}: {out} already exists; choose another --runs (runs are not reused)")
         check_output(out, overwrite=False, inputs=inputs_of(args), flag="--runs")
-        cfgs[name] = run_config.resolve(run_config.parser(run_lib.__doc__).parse_args(run_argv(args, name, blocks)))
+        argv = run_argv(args, name, blocks)
+        cfgs[name] = run_config.resolve(run_config.parser("train.run's settings").parse_args(argv))
     return cfgs
-
-
-def head_result(run_dir: Path) -> dict:
-    """The scores train.run wrote to RUN/test_metrics.json, with the best epoch and the training time."""
-    path = run_dir / "test_metrics.json"
-    try:
-        test = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise CompareError(f"cannot read {path}: {e}") from None
-    return {k: test[k] for k in SCORES} | {"epoch": test["epoch"], "training": evaluate.training_time(run_dir)}
 
 
 def pooled_splits(data: Path, names) -> voc_dataset.Split:
@@ -124,7 +112,7 @@ def pooled_splits(data: Path, names) -> voc_dataset.Split:
 def head_on(run_dir: Path, split, resolution: int, loader) -> dict:
     """The head run's model/ scored on `split` at `resolution` (train.evaluate's scores)."""
     model = segmenter.load(run_dir)
-    scores = evaluate.evaluate(model.params, model.config, split, resolution, loader, steps.Placement.create(1))
+    scores = evaluate(model.params, model.config, split, resolution, loader, steps.Placement.create(1))
     return {k: scores[k] for k in SCORES}
 
 
@@ -170,28 +158,28 @@ def main(argv=None) -> int:
             raise CompareError(f"--ssl {args.ssl}: no such directory (a ViT backbone directory, e.g. "
                                "train.pretrain's RUN/backbone)")
         store.read_record(args.ssl, store.BACKBONE)  # "... is not a vitjax backbone directory" before any work
-        ssl_params, ssl_config, _ = knn_probe.load_backbone(str(args.ssl), args.blocks, 0)
+        ssl_params, ssl_config, _ = knn_lib.load_backbone(str(args.ssl), args.blocks, 0)
         blocks = ssl_config.depth
-        knn_probe.check_json(args.json, MODULE, inputs)
+        check_json(args.json, MODULE, inputs)
         cfgs = check_runs(args, blocks)
         resolution, seed = cfgs["random"].resolution, cfgs["random"].seed
-        names, train, test = knn_probe.load_data(args.data, "test")
+        names, train, test = knn_lib.load_data(args.data, "test")
         extra = pooled_splits(args.eval_data, names) if args.eval_data else None
-        backbone = {"random": knn_probe.random_backbone(seed, blocks), "ssl": (ssl_params, ssl_config)}
+        backbone = {"random": knn_lib.random_backbone(seed, blocks), "ssl": (ssl_params, ssl_config)}
         loader = loader_lib.Loader(cfgs["random"].workers)
         try:  # the probes first: seconds, and a bad --k is refused before any training
-            knn = {name: knn_probe.probe(*backbone[name], train, test, resolution, len(names), loader, k=args.k,
-                                         temperature=args.temperature) for name in NAMES}
+            knn = {name: knn_lib.probe(*backbone[name], train, test, resolution, len(names), loader, k=args.k,
+                                       temperature=args.temperature) for name in NAMES}
             knn_extra = {} if extra is None else {
-                name: knn_probe.probe(*backbone[name], train, extra, resolution, len(names), loader, k=args.k,
-                                      temperature=args.temperature) for name in NAMES}
+                name: knn_lib.probe(*backbone[name], train, extra, resolution, len(names), loader, k=args.k,
+                                    temperature=args.temperature) for name in NAMES}
         finally:
             loader.close()
         for name in NAMES:
             print(f"k-NN {name}: mIoU {knn[name]['miou']:.4f} mAcc {knn[name]['macc']:.4f}", file=sys.stderr)
         head = {}
         for name in NAMES:
-            code = run_lib.main(run_argv(args, name, blocks))
+            code = train_run(run_argv(args, name, blocks))
             if code:
                 raise CompareError(f"the head run on the {name} backbone ({args.runs / name}) stopped with exit "
                                    f"code {code} (its error is above)")
@@ -216,7 +204,7 @@ def main(argv=None) -> int:
         if extra:
             report["eval_data"] = {"data": str(args.eval_data), "splits": extra.name, "images": len(extra)}
             report["delta"]["eval_data"] = _delta({name: report[name]["eval_data"] for name in NAMES})
-        knn_probe.write_json(args.json, report, MODULE, argv, inputs)
+        write_json(args.json, report, MODULE, argv, inputs)
     except (ValueError, store.CheckpointFormatError) as e:  # CompareError, ConfigError, DatasetError, ProbeError
         print(f"ssl_compare: error: {e}", file=sys.stderr)
         return EXIT_REFUSED

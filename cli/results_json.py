@@ -1,0 +1,40 @@
+"""A CLI's --json results file: checked before the work, written whole after it, replaced only when ours.
+
+A results JSON is run_record.write's (the run record, then the CLI's data). An existing one is replaced only when
+its "command" says the same `python -m MODULE` wrote it (`result_owner`); the overwrite rule is
+vitjax/atomic_dir.py's.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cli import run_record
+from cli.output_path import check_writable
+from vitjax.atomic_dir import atomic_file, check_output
+
+
+def result_owner(module: str):
+    """An atomic_file owner: an existing JSON may be replaced only when `python -m module` wrote it."""
+    def owner(path: Path) -> str | None:
+        try:
+            command = json.loads(path.read_text()).get("command", "")
+        except (OSError, ValueError, AttributeError):
+            command = None
+        if isinstance(command, str) and (command + " ").startswith(f"python -m {module} "):
+            return None
+        return f"is not a result written by python -m {module}"
+    return owner
+
+
+def check_json(path, module: str, inputs) -> Path:
+    """--json is writable and, if it exists, ours to replace (nothing is created): before the work starts."""
+    check_writable(path, "--json")
+    return check_output(path, overwrite=True, owner=result_owner(module), inputs=inputs, flag="--json")
+
+
+def write_json(path, report: dict, module: str, argv, inputs) -> None:
+    """run_record.write's JSON, through a temporary sibling renamed over `path` (a reader never sees half)."""
+    with atomic_file(path, overwrite=True, owner=result_owner(module), inputs=inputs, flag="--json") as tmp:
+        run_record.write(tmp, report, module, argv)
