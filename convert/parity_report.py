@@ -28,7 +28,7 @@ import torch
 from convert import dino_conversion
 from convert.torch_reference import random_reference
 from vitjax import pos_embed, vit
-from cli import run_record
+from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 
 SIZES = ((224, 224), (240, 240), (480, 480), (240, 320))
@@ -128,9 +128,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m convert.parity_report", description=__doc__.split("\n")[0])
     parser.add_argument("--json", type=Path, default=None, help="write the report (with the run record) here")
     args = parser.parse_args(argv)
-    if args.json and not args.json.parent.is_dir():
-        print(f"parity_report: error: cannot write {args.json}: no such directory", file=sys.stderr)
-        return EXIT_REFUSED
+    if args.json:
+        try:  # before the measurement; an existing file is replaced only when it is this command's report
+            results_json.check_json(args.json, "convert.parity_report", ())
+        except ValueError as e:
+            print(f"parity_report: error: {e}", file=sys.stderr)
+            return EXIT_REFUSED
     report = measure()
     for r in report["vit"]:
         print(f"depth {r['depth']:2d} {r['size'][0]}x{r['size'][1]}: tokens {r['tokens']:.2e}, "
@@ -138,7 +141,7 @@ def main(argv=None) -> int:
     for g in report["pos_embed"]:
         print(f"pos_embed {g['grid'][0]}x{g['grid'][1]}: {g['vs_torch_float32']:.2e} vs torch float32")
     if args.json:
-        run_record.write(args.json, report, "convert.parity_report", argv)
+        results_json.write_json(args.json, report, "convert.parity_report", argv)
         print(f"wrote {args.json}")
     bad = violations(report)
     for line in bad:

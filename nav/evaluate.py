@@ -41,13 +41,17 @@ import dataclasses
 import math
 import sys
 
-from nav.closedloop import harness
+from cli import results_json
+from cli.exit_codes import EXIT_REFUSED
+from cli.output_path import check_writable
+from nav.closedloop import harness, trajectory_plot
 from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
-from cli.exit_codes import EXIT_REFUSED
+from vitjax.atomic_dir import check_output
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
-from cli.output_path import check_writable
 from vitjax.resolution import resolution_error
+
+MODULE = "nav.evaluate"
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
@@ -134,6 +138,11 @@ def _parser() -> _Parser:
     return p
 
 
+def _inputs(a) -> list[tuple[str, str]]:
+    """What the outputs must never replace: the model directory."""
+    return [("--run", a.run)] if a.run else []
+
+
 def _check(p, a, outer: int, inner: int) -> str:
     """Refuse (p.error: one line, exit 2) the first bad flag, before anything loads or drives -> the map's name."""
     if a.laps < 1 or outer < 0 or inner < 0 or outer + inner < 1:
@@ -153,12 +162,14 @@ def _check(p, a, outer: int, inner: int) -> str:
         p.error("--offset is for --baseline privileged")
     if not (math.isfinite(a.offset) and abs(a.offset) <= 0.2):
         p.error(f"--offset must be within +-0.2 m, got {a.offset}")
-    for flag, path in (("--json", a.json), ("--plot", a.plot)):
-        if path:
-            try:
-                check_writable(path, flag)  # before the laps are driven
-            except ValueError as e:
-                p.error(str(e))
+    try:  # before the laps are driven; an existing output is replaced only when it is ours (cli/results_json.py)
+        if a.json:
+            results_json.check_json(a.json, MODULE, _inputs(a))
+        if a.plot:
+            check_output(check_writable(a.plot, "--plot"), overwrite=True, owner=trajectory_plot.png_only,
+                         inputs=_inputs(a), flag="--plot")
+    except ValueError as e:
+        p.error(str(e))
     return map_name
 
 
@@ -221,15 +232,11 @@ def _drive(a, driver: Driver, outer: int, inner: int, map_name: str) -> dict:
 def _write(a, result: dict, image, argv) -> None:
     """--plot (the top-down trajectories) and --json (the run record and the result)."""
     if a.plot:
-        from nav.closedloop import trajectory_plot
-
         trajectory_plot.save(a.plot, trajectory_plot.draw(image, result["grid"], result["tile_size"],
-                                                          result["runs"]))
+                                                          result["runs"]), inputs=_inputs(a))
         print(f"wrote {a.plot}")
     if a.json:
-        from cli import run_record
-
-        run_record.write(a.json, result, "nav.evaluate", argv, indent=1)
+        results_json.write_json(a.json, result, MODULE, argv, _inputs(a), indent=1)
         print(f"wrote {a.json}")
 
 

@@ -17,11 +17,31 @@ exit code 1 and one line saying so.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
+
+
+def _video_only(path) -> str | None:
+    """An existing --record is replaced only when it is a video (MP4/MOV, AVI or Matroska), never another file."""
+    with open(path, "rb") as f:
+        head = f.read(12)
+    video = head[4:8] == b"ftyp" or (head[:4] == b"RIFF" and head[8:12] == b"AVI ") or head[:4] == b"\x1aE\xdf\xa3"
+    return None if video else "is not a video file"
+
+
+def _log_only(path) -> str | None:
+    """An existing --commands is replaced only when it is a command log (JSON lines of t, v, omega) or empty."""
+    with open(path, "rb") as f:
+        first = f.readline(4096)
+    try:
+        ok = not first or set(json.loads(first)) == {"t", "v", "omega"}
+    except (ValueError, TypeError):
+        ok = False
+    return None if ok else "is not a command log written by python -m nav.run"
 
 
 def main(argv=None) -> int:
@@ -50,6 +70,7 @@ def main(argv=None) -> int:
     from sim.client import SimError
     from cli.exit_codes import EXIT_REFUSED
     from cli.output_path import check_writable
+    from vitjax.atomic_dir import check_output
 
     log = lambda msg: print(f"nav.run: {msg}", file=sys.stderr, flush=True)
     try:
@@ -57,9 +78,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--rate must be positive, got {args.rate}")
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be at least 1, got {args.frames}")
-        for flag, path in (("--record", args.record), ("--commands", args.commands)):
-            if path is not None:
-                check_writable(path, flag)  # before the model loads and the camera opens
+        inputs = [("--run", args.run)] + ([("--source", args.source)] if Path(args.source).exists() else [])
+        for flag, path, owner in (("--record", args.record, _video_only), ("--commands", args.commands, _log_only)):
+            if path is not None:  # before the model loads and the camera opens; never an input, never foreign
+                check_output(check_writable(path, flag), overwrite=True, owner=owner, inputs=inputs, flag=flag)
         model = vitjax.load(args.run)
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
                                   compute_dtype=driving_dtype(args.compute_dtype))

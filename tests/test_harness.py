@@ -133,7 +133,7 @@ def test_oracle_completes_a_lap_without_major_infractions(sim):
     assert 50 < lap["time"] < 90 and lap["mean_abs_dist"] < 0.06
     assert run["progress_m"] >= result["loop_length_m"]
     assert lap["minor"] == sum(e["kind"] == "minor" and not e.get("cancelled") for e in run["events"])
-    assert run["hold_frames"] == 1  # pinned (the hold is measured in test_slow_policy_holds_commands_for_its_compute_time)
+    assert run["hold_frames"] == 1  # as pinned (test_slow_policy_holds_commands_for_its_compute_time measures it)
     closed = [e["seconds"] for e in run["events"] if "seconds" in e]
     assert all(d > 0 for d in closed) and lap["line_seconds"] == pytest.approx(sum(closed), abs=0.2)
 

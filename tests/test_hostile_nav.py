@@ -107,6 +107,24 @@ def test_nav_run_refuses_bad_resolution_and_outputs_before_driving(capsys, model
     assert tree_digest(tmp_path) == before and not (tmp_path / "missing").exists()
 
 
+def test_nav_run_outputs_never_replace_an_input_or_a_foreign_file(capsys, model_dir, tmp_path):
+    """--record equal to a video --source, or inside the folder --source, and a --commands file that is not a
+    command log are refused before the model loads; nothing changes."""
+    folder = _frames_folder(tmp_path)
+    video = tmp_path / "drive.mp4"
+    video.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(32))  # an MP4 header: a video, but the input
+    notes = tmp_path / "notes.jsonl"
+    notes.write_text('{"experiment": 3}\n')
+    before = tree_digest(tmp_path)
+    refused(capsys, nav_run.main, ["--run", str(model_dir), "--source", str(video), "--record", str(video)],
+            f"--record {video} is the input --source {video}; refusing to write over an input")
+    refused(capsys, nav_run.main, ["--run", str(model_dir), "--source", str(folder), "--record",
+                                   str(folder / "out.mp4")], f"lies inside the input --source {folder}")
+    refused(capsys, nav_run.main, ["--run", str(model_dir), "--source", str(folder), "--commands", str(notes)],
+            f"--commands {notes} is not a command log written by python -m nav.run; refusing to replace it")
+    assert tree_digest(tmp_path) == before
+
+
 def test_evaluation_clis_refuse_unwritable_outputs_first(capsys, model_dir, tmp_path):
     (tmp_path / "keep.txt").write_text("x")
     before = tree_digest(tmp_path)
@@ -120,6 +138,30 @@ def test_evaluation_clis_refuse_unwritable_outputs_first(capsys, model_dir, tmp_
     refused(capsys, bench.main, ["--depths", "1", "--resolutions", "64", "--reps", "1", "--json", str(missing)],
             f"--json {missing}: no such directory")
     assert tree_digest(tmp_path) == before and not (tmp_path / "nope").exists()
+
+
+def test_results_json_and_plot_replace_only_their_own_files(capsys, model_dir, tmp_path):
+    """--json replaces only a results JSON the same command wrote, --plot only a PNG, and neither an input:
+    a foreign file, the run's own model.json, or a non-PNG at --plot is refused before any work, unchanged."""
+    foreign = tmp_path / "notes.json"
+    foreign.write_text('{"command": "python -m nav.bench --reps 1", "mine": true}\n')
+    text = tmp_path / "plot.png"
+    text.write_text("not an image")
+    before, model_before = tree_digest(tmp_path), tree_digest(model_dir)
+    lane = ["--baseline", "hsv", "--scene", "lane", "--laps", "1"]
+    refused(capsys, nav_evaluate.main, lane + ["--json", str(foreign)],
+            f"--json {foreign} is not a result written by python -m nav.evaluate; refusing to replace it")
+    refused(capsys, nav_evaluate.main, lane + ["--plot", str(text)],
+            f"--plot {text} is not a PNG image; refusing to replace it")
+    refused(capsys, nav_evaluate.main, ["--run", str(model_dir), "--scene", "lane", "--laps", "1",
+                                        "--json", str(model_dir / "model.json")],
+            f"--json {model_dir / 'model.json'} lies inside the input --run {model_dir}")
+    refused(capsys, train_evaluate.main, ["--run", str(model_dir), "--data", DATA, "--resolution", "32",
+                                          "--json", str(model_dir / "model.json")],
+            f"--json {model_dir / 'model.json'} lies inside the input --run {model_dir}")
+    refused(capsys, bench.main, ["--depths", "1", "--resolutions", "64", "--reps", "1", "--json", str(text)],
+            f"--json {text} is not a result written by python -m nav.bench; refusing to replace it")
+    assert tree_digest(tmp_path) == before and tree_digest(model_dir) == model_before
 
 
 def test_show_attention_refuses_a_directory_as_out(capsys, tmp_path):

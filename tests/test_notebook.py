@@ -36,7 +36,7 @@ def _parameters_index(nb) -> int:
 
 @pytest.fixture(scope="module")
 def xla_cache(tmp_path_factory):
-    return os.environ["JAX_COMPILATION_CACHE_DIR"]  # the suite's one cache (tests/conftest.py): both executions share it
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]  # the suite's one cache (tests/conftest.py)
 
 
 def _execute(workdir: Path, devices: int, cache: Path):

@@ -29,7 +29,7 @@ import numpy as np
 
 from train import steps
 from vitjax import heads, preprocess, segmenter, vit
-from cli import run_record
+from cli import results_json
 from vitjax.classes import CLASS_NAMES
 from cli.exit_codes import EXIT_REFUSED
 from vitjax.execution import Execution
@@ -136,9 +136,12 @@ def main(argv=None) -> int:
     if errors:
         print(f"bench_steps: error: {errors[0]}", file=sys.stderr)
         return EXIT_REFUSED
-    if args.json and not args.json.parent.is_dir():
-        print(f"bench_steps: error: cannot write {args.json}: no such directory", file=sys.stderr)
-        return EXIT_REFUSED
+    if args.json:
+        try:  # before the timing; an existing file is replaced only when it is this command's result
+            results_json.check_json(args.json, "train.bench_steps", ())
+        except ValueError as e:
+            print(f"bench_steps: error: {e}", file=sys.stderr)
+            return EXIT_REFUSED
     config = segmenter.SegmenterConfig(vit.ViTConfig(depth=args.blocks), HEAD)
     k1, k2 = jax.random.split(jax.random.key(0))
     params = {"backbone": vit.init(k1, config.backbone), "head": heads.init(k2, config.head)}
@@ -185,7 +188,7 @@ def main(argv=None) -> int:
     if args.json:
         report = {"device": jax.devices()[0].device_kind, "blocks": args.blocks, "batch_size": args.batch_size,
                   "steps": args.steps, "rounds": args.rounds, "rows": rows}
-        run_record.write(args.json, report, "train.bench_steps", argv)
+        results_json.write_json(args.json, report, "train.bench_steps", argv)
         print(f"wrote {args.json}")
     return 0
 

@@ -21,10 +21,18 @@ from train import steps
 from train.datasets import voc as voc_dataset
 from train.scoring import evaluate, training_time
 from vitjax import backbones, segmenter, store
-from cli import run_record
+from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
-from cli.output_path import check_writable
 from vitjax.resolution import check_resolution
+
+MODULE = "train.evaluate"
+
+
+def _inputs(args) -> list[tuple[str, Path]]:
+    """What --json must never replace: the dataset, and the model the run exported (its other files, such as
+    an earlier evaluate_SPLIT.json, are the run's outputs)."""
+    model = args.run / "model"
+    return [("--data", args.data), ("--run", model if model.is_dir() else args.run)]
 
 
 def main(argv=None) -> int:
@@ -44,7 +52,8 @@ def main(argv=None) -> int:
         model = segmenter.load(args.run)
         for r in args.resolution:  # cnn32 takes multiples of 16
             check_resolution(r, "--resolution", backbones.granularity(model.config.backbone), voc_dataset.DatasetError)
-        check_writable(args.json or args.run / f"evaluate_{args.split}.json", "--json")  # before the evaluation
+        # before the evaluation: replaced only when it is an earlier train.evaluate result, never an input
+        results_json.check_json(args.json or args.run / f"evaluate_{args.split}.json", MODULE, _inputs(args))
         names = voc_dataset.read_class_names(args.data)
         if list(names) != list(model.class_names):
             raise voc_dataset.DatasetError(
@@ -84,7 +93,7 @@ def main(argv=None) -> int:
     report = {"run": str(args.run), "data": str(args.data), "split": args.split, "train_resolution": model.resolution,
               "class_names": list(names), "training": training_time(args.run),
               "results": {str(r): s for r, s in rows.items()}}
-    run_record.write(out, report, "train.evaluate", argv)
+    results_json.write_json(out, report, MODULE, argv, _inputs(args))
     print(f"wrote {out}")
     return 0
 

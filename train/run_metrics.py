@@ -14,6 +14,8 @@ import json
 import os
 from pathlib import Path
 
+from vitjax.atomic_dir import write_whole
+
 
 class MetricsError(ValueError):
     """A metrics.jsonl that cannot be read back; the message is one line."""
@@ -64,17 +66,15 @@ class Metrics:
         if kept == self.records and not self._dirty:
             return
         self.records = kept
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        try:
+        text = "".join(json.dumps(r) + "\n" for r in self.records)
+
+        def synced(tmp: Path) -> None:  # on the disk before it replaces the file
             with open(tmp, "w") as f:
-                f.write("".join(json.dumps(r) + "\n" for r in self.records))
+                f.write(text)
                 f.flush()
                 os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except OSError as e:
-            raise OSError(e.errno, e.strerror, str(self.path)) from None  # name the file, not its temporary
-        finally:
-            tmp.unlink(missing_ok=True)
+
+        write_whole(self.path, synced)  # an OSError names the file, not its temporary
         self._dirty = False
 
     def append(self, record: dict) -> None:

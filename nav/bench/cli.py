@@ -25,8 +25,8 @@ same round's matmul GFLOP/s (bf16: also of a 2048^2 bf16 matmul with f32 accumul
 paired ratio to every other pipeline.
 PyTorch's ViT at 960 needs ~21 GB for dense attention; it is skipped unless --torch-960 (the CNNs always run).
 The JSON starts with the run record (command, commit, machine, date: cli/run_record.py); results/render.py
-turns results/bench.json and results/bench_960.json into the README's Table I. The pipelines, the workers and
-the paired timing are nav/bench/pipelines.py; this module is the command line and the report.
+turns results/table_i.json and results/table_i_960.json into the README's Table I. The pipelines, the workers
+and the paired timing are nav/bench/pipelines.py; this module is the command line and the report.
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ from nav.bench import models as bench_models
 from nav.bench.models import model_flops
 from nav.bench.peers import PEERS
 from nav.bench.pipelines import VITJAX, measure_row, serve
-from vitjax import resnet
+from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
-from cli.output_path import check_writable
+from vitjax import resnet
 from vitjax.resolution import resolution_error
 
 # Rough peak of the PyTorch reference at 960 (not measured): its dense (6, 14401, 14401) f32 attention is ~5 GB
@@ -81,7 +81,7 @@ def first_error(args) -> str | None:
     errors += [f"--reps must be >= 1, got {args.reps}"] if args.reps < 1 else []
     if args.json:
         try:
-            check_writable(args.json, "--json")  # before minutes of timing, not after
+            results_json.check_json(args.json, "nav.bench", ())  # before minutes of timing, not after
         except ValueError as e:
             errors.append(str(e))
     return next((e for e in errors if e), None)
@@ -102,9 +102,7 @@ def main(argv=None) -> int:
             rows.append(measure(model, r, args))
             report(rows[-1])
     if args.json:
-        from cli import run_record
-
-        run_record.write(args.json, {"reps": args.reps, "rows": rows}, "nav.bench", argv)
+        results_json.write_json(args.json, {"reps": args.reps, "rows": rows}, "nav.bench", argv)
         print(f"wrote {args.json}")
     return 0
 

@@ -35,11 +35,12 @@ import numpy as np
 
 from nav.bench import models as bench_models
 from nav.bench import pipelines
-from vitjax import attention, execution as execution_lib, matmul, vit
-from cli import run_record
+from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
-from cli.output_path import check_writable
+from vitjax import attention, execution as execution_lib, matmul, vit
 from vitjax.resolution import resolution_error
+
+MODULE = "nav.bench.profile_step"
 
 PARTS = ("patch_embed", "dense", "head", "attention_mm", "softmax", "layernorm", "gelu", "rest")
 MATMUL_PARTS = ("patch_embed", "dense", "head", "attention_mm")
@@ -161,7 +162,7 @@ def table(rows) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m nav.bench.profile_step", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m " + MODULE, description=__doc__.split("\n")[0])
     p.add_argument("--depths", type=int, nargs="+", default=[1, 3])
     p.add_argument("--resolutions", type=int, nargs="+", default=[240, 480])
     p.add_argument("--bf16", action="store_true", help="profile the bf16 pipeline instead of float32")
@@ -178,7 +179,7 @@ def main(argv=None) -> int:
     errors = [e for e in errors if e]
     if not errors and args.json:
         try:
-            check_writable(args.json, "--json")
+            results_json.check_json(args.json, MODULE, ())
         except ValueError as e:
             errors.append(str(e))
     if errors:
@@ -189,7 +190,7 @@ def main(argv=None) -> int:
             for r in args.resolutions]
     print(table(rows))
     if args.json:
-        run_record.write(args.json, {"reps": args.reps, "rounds": args.rounds, "rows": rows}, "nav.bench.profile_step", argv)
+        results_json.write_json(args.json, {"reps": args.reps, "rounds": args.rounds, "rows": rows}, MODULE, argv)
         print(f"wrote {args.json}")
     return 0
 

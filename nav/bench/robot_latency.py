@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
+from cli import results_json
+
 ROOT = Path(__file__).resolve().parents[2]  # the repository root
 NAME = "standin"
 
@@ -186,14 +188,16 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="steady driving measured for the latency")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args(argv)
-    from cli import run_record  # the command, commit and machine beside the numbers
-
+    if args.json:
+        try:  # before the robot is driven; replaced only when it is this command's result
+            results_json.check_json(args.json, "nav.bench.robot_latency", [("--run", args.run)])
+        except ValueError as e:
+            parser.error(str(e))
     with TemporaryDirectory() as tmp:
         result = measure(args, Path(tmp))
     print(json.dumps(result, indent=2))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        run_record.write(args.json, result, "nav.bench.robot_latency", argv)
+        results_json.write_json(args.json, result, "nav.bench.robot_latency", argv, [("--run", args.run)])
     return 0
 
 

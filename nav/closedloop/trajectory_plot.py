@@ -23,6 +23,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from vitjax.atomic_dir import atomic_file
+
 COLOURS = {"outer": (40, 110, 255), "inner": (255, 140, 0)}  # RGB
 MINOR, MAJOR, RECOVERY = (255, 230, 0), (230, 0, 0), (0, 200, 60)
 LOOK_AT_NORTH = 0.01  # m: the top-down camera looks at the map centre moved this far north (-z)
@@ -133,7 +135,17 @@ def close_up(top_down: np.ndarray, grid, tile_size: float, centre, half_size: fl
     return img
 
 
-def save(path: str, image: np.ndarray) -> None:
-    """Write an RGB image as PNG; OSError (one line) when it cannot be written."""
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
+def png_only(path) -> str | None:
+    """An existing --plot is replaced only when it is a PNG (an earlier plot), never another file."""
+    with open(path, "rb") as f:
+        return None if f.read(8) == b"\x89PNG\r\n\x1a\n" else "is not a PNG image"
+
+
+def save(path: str, image: np.ndarray, inputs=()) -> None:
+    """Write an RGB image as PNG, whole (atomic_file: a temporary sibling renamed over `path`); OSError (one
+    line) when it cannot be encoded, OutputRefused when `path` is a file that is not a PNG."""
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
         raise OSError(f"cannot write {path}")
+    with atomic_file(path, overwrite=True, owner=png_only, inputs=inputs, flag="--plot") as tmp:
+        tmp.write_bytes(png.tobytes())

@@ -189,8 +189,8 @@ def read_frame(path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def check_frame(frame, expected_shape) -> str | None:
-    """Why a frame must not be driven on, or None if it is fine."""
+def stream_frame_problem(frame, expected_shape) -> str | None:
+    """Why a frame of a stream must not be driven on (nav.frame_problem, and the stream's own shape), or None."""
     if not isinstance(frame, np.ndarray):
         return f"frame of type {type(frame).__name__} is not a numpy array"
     if frame.ndim == 3 and expected_shape is not None and frame.shape != expected_shape:

@@ -21,7 +21,7 @@ import math
 import signal
 import time
 
-from nav.robot.frame_sources import SourceLost, check_frame
+from nav.robot.frame_sources import SourceLost, stream_frame_problem
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -66,7 +66,7 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
                     break
                 stop(getattr(source, "fault", None) or f"no frame within {frame_timeout:.3f} s")
                 continue
-            problem = check_frame(frame, expected_shape)
+            problem = stream_frame_problem(frame, expected_shape)
             if problem:
                 stop(f"bad frame: {problem}")
                 continue
