@@ -11,6 +11,14 @@ Accepted layouts (all loaded with `torch.load(..., weights_only=True)`, which ne
   torchvision classifier `fc.weight/bias`.
 DINO's training checkpoint also pickles its `args` as an `argparse.Namespace`: that one plain-data class is
 allowed to the weights-only unpickler; any other class or function in the file is refused.
+
+Every entry of the state_dict must be a dense float tensor (`weight_problem` says what is not: a non-tensor, a
+sparse, nested, quantized, integer, bool, complex or meta tensor), named by a printable string key that no
+other entry shares once `module.` is stripped. float16, bfloat16, float8 and float64 weights are converted to
+float32 (float64 rounded; a value beyond float32's range is refused); NaN and Inf are refused. `load` checks
+all that without touching a tensor's values (the file is memory-mapped where torch allows it), so a caller can
+check shapes before `to_numpy` reads them: a small file holding a stride-0 view of a huge shape is refused by
+its shape, never expanded. Every refusal is one line naming the file, and the key where there is one.
 """
 
 from __future__ import annotations
@@ -56,6 +64,11 @@ def torch_load(path: Path):
     try:
         with warnings.catch_warnings(), torch.serialization.safe_globals([argparse.Namespace]):
             warnings.simplefilter("ignore")  # e.g. torch's pickle-protocol notice: the error line says enough
+            try:  # mmap: values are read only when used, so a huge mis-shaped tensor is refused unread
+                return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError as e:
+                if "mmap can only be used" not in str(e):  # a legacy (pre-zip) file: read it whole
+                    raise
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle, zip and torch errors all mean the same here: not a loadable checkpoint
         found = re.search(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL) ([\w.]+)", str(e))
@@ -73,6 +86,23 @@ def _is_tensor_dict(obj) -> bool:
     return isinstance(obj, dict) and bool(obj) and any(isinstance(v, torch.Tensor) for v in obj.values())
 
 
+MAX_KEY = 200  # characters of a state_dict name; DINO's longest is 26
+
+
+def listing(items, limit=6) -> str:
+    items = sorted(items)
+    return ", ".join(items[:limit]) + (f" (+{len(items) - limit} more)" if len(items) > limit else "")
+
+
+def _check_keys(sd: dict) -> None:
+    for key in sd:
+        if not isinstance(key, str):
+            raise CheckpointError(f"a key that is not a string: {ascii(key)[:80]} ({type(key).__name__})")
+        if len(key) > MAX_KEY or not key.isprintable():
+            shown = ascii(key[:60]) + ("..." if len(key) > 60 else "")
+            raise CheckpointError(f"a key that is not a state_dict name: {shown} ({len(key)} characters)")
+
+
 def unwrap(obj) -> tuple[dict, str, list[str]]:
     """(flat state_dict, layout name, dropped keys) from whatever torch.load returned."""
     if not isinstance(obj, dict):
@@ -80,18 +110,22 @@ def unwrap(obj) -> tuple[dict, str, list[str]]:
     layout = "state_dict"
     if "teacher" in obj:
         obj, layout = obj["teacher"], "dino-training-teacher"
+        if not isinstance(obj, dict):
+            raise CheckpointError(f"not a checkpoint: its teacher is a {type(obj).__name__}, not a dict of tensors")
     elif not _is_tensor_dict(obj):
         for wrapper in ("state_dict", "model"):
             if _is_tensor_dict(obj.get(wrapper)):
                 obj, layout = obj[wrapper], f"wrapped-{wrapper}"
                 break
-    if not isinstance(obj, dict) or not obj:
+    if not obj:
         raise CheckpointError("not a checkpoint: no dict of tensors found")
-    sd = {}
-    for key, value in obj.items():
-        key = str(key)
-        key = key[len("module.") :] if key.startswith("module.") else key
-        sd[key] = value
+    _check_keys(obj)
+    sd, original = {}, {}
+    for name, value in obj.items():
+        key = name[len("module.") :] if name.startswith("module.") else name
+        if key in sd:
+            raise CheckpointError(f"two entries for {key}: {original[key]} and {name}")
+        sd[key], original[key] = value, name
     dropped = []
     if any(k.startswith("backbone.") for k in sd):  # DINO's MultiCropWrapper: backbone + projection head
         dropped = sorted(k for k in sd if not k.startswith("backbone."))
@@ -103,23 +137,60 @@ def unwrap(obj) -> tuple[dict, str, list[str]]:
     return sd, layout, dropped
 
 
-def to_numpy(sd: dict) -> dict[str, np.ndarray]:
-    """float32 numpy arrays; non-tensors, non-float tensors and non-finite values are refused by name."""
+WEIGHTS_MUST_BE = "weights must be dense float tensors"
+
+
+def weight_problem(value) -> tuple[str, str] | None:
+    """None for a dense float tensor with values (what every state_dict entry must be); else (what it is not,
+    what it is), e.g. ("not dense tensors", "sparse_coo"), ("not float tensors", "int64"). Reads no values."""
     import torch
 
-    bad_type, non_finite, out = [], [], {}
+    if not isinstance(value, torch.Tensor):
+        return "not tensors", type(value).__name__
+    if value.is_nested:
+        return "not dense tensors", "nested"
+    if value.layout != torch.strided:
+        return "not dense tensors", str(value.layout).removeprefix("torch.")  # sparse_coo, sparse_csr, ...
+    dtype = str(value.dtype).removeprefix("torch.")
+    if value.is_quantized:
+        return "not float tensors", f"quantized {dtype}"
+    if not value.is_floating_point():
+        return "not float tensors", dtype  # int64, bool, complex64, ...
+    if value.device.type != "cpu":  # map_location="cpu" moved every real device: a meta tensor has no values
+        return "tensors without values", value.device.type
+    return None
+
+
+def check_weights(sd: dict) -> None:
+    """Refuse, in one line naming the keys, every entry that `weight_problem` finds wrong."""
+    found: dict[str, list[str]] = {}
     for k, v in sd.items():
-        if not isinstance(v, torch.Tensor) or not v.is_floating_point():
-            bad_type.append(k)
-            continue
-        a = v.detach().to(torch.float32).numpy()
+        problem = weight_problem(v)
+        if problem:
+            found.setdefault(problem[0], []).append(f"{k} ({problem[1]})")
+    if found:
+        groups = [f"{what}: {listing(keys)}" for what, keys in found.items()]
+        raise CheckpointError("; ".join([WEIGHTS_MUST_BE, *groups]))
+
+
+def to_numpy(sd: dict) -> dict[str, np.ndarray]:
+    """float32 numpy arrays (copies, not views of the file) of entries `check_weights` accepted; NaN, Inf and
+    float64 values beyond float32's range are refused by name."""
+    import torch
+
+    check_weights(sd)
+    non_finite, overflow, out = [], [], {}
+    for k, v in sd.items():
+        t = v.detach()
+        a = t.to(torch.float32).numpy()
         if not np.isfinite(a).all():
-            non_finite.append(k)
-        out[k] = a
-    if bad_type:
-        raise CheckpointError(f"entries that are not float tensors: {', '.join(sorted(bad_type)[:6])}")
+            (overflow if bool(torch.isfinite(t.to(torch.float64)).all()) else non_finite).append(k)  # exact
+            continue
+        out[k] = a.copy() if t.dtype == torch.float32 else a
     if non_finite:
-        raise CheckpointError(f"tensors with NaN or Inf values: {', '.join(sorted(non_finite)[:6])}")
+        raise CheckpointError(f"tensors with NaN or Inf values: {listing(non_finite)}")
+    if overflow:
+        raise CheckpointError(f"values beyond float32's range (|x| > 3.4e38): {listing(overflow)}")
     return out
 
 
@@ -129,18 +200,34 @@ def source_depth(names) -> int:
     return max(idx) + 1 if idx else 0
 
 
-def read(path) -> tuple[dict[str, np.ndarray], str, list[str]]:
-    """(DINO-named float32 arrays, layout, dropped keys) for the checkpoint at `path`."""
+def load(path) -> tuple[dict, str, list[str]]:
+    """(DINO-named torch tensors, layout, dropped keys) for the checkpoint at `path`: every entry a dense float
+    tensor under a checked key; no values read yet (check shapes, then `to_numpy`)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    sd, layout, dropped = unwrap(torch_load(path))
-    return to_numpy(drop_counters(sd)), layout, dropped
+    obj = torch_load(path)  # its errors name the file
+    try:
+        sd, layout, dropped = unwrap(obj)
+        sd = drop_counters(sd)
+        check_weights(sd)
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    return sd, layout, dropped
+
+
+def read(path) -> tuple[dict[str, np.ndarray], str, list[str]]:
+    """(DINO-named float32 arrays, layout, dropped keys) for the checkpoint at `path`."""
+    sd, layout, dropped = load(path)
+    try:
+        return to_numpy(sd), layout, dropped
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
 
 
 def drop_counters(sd: dict) -> dict:
     """sd without BatchNorm's `<bn>.num_batches_tracked`: integer scalars, no weights. Anything else under that
-    name (a float, a vector) stays and is refused by to_numpy or the key check."""
+    name (a float, a vector) stays and is refused by check_weights or the key check."""
     import torch
 
     def counter(k, v):

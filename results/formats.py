@@ -14,14 +14,23 @@ class ResultsError(ValueError):
     """A results file is missing or lacks what a table needs; the message names the file."""
 
 
+READ: list[Path] = []  # the files load() has read, in order: a renderer that trips on one names the last
+
+
 def load(results: Path, name: str) -> dict:
+    """results/NAME as a JSON object; ResultsError (one line naming the file) when it is missing, not JSON, or
+    not an object."""
     path = results / name
+    READ.append(path)
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except FileNotFoundError:
         raise ResultsError(f"{path} is missing") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ResultsError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ResultsError(f"{path} is not a JSON object (a results file starts with its run record)")
+    return data
 
 
 # ---- number formats (one place, so a table keeps its look when its numbers change) ----

@@ -29,6 +29,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+from results import formats
 from results.formats import ResultsError, describe, load, origin, paper_number, rate, sci, span  # noqa: F401
 from results.table_i import bench, bench_notes
 
@@ -336,8 +337,22 @@ def render(text: str, results: Path = RESULTS) -> str:
     missing = [n for n in BLOCKS if n not in found]
     if missing:
         raise ResultsError(f"README lacks the block <!-- results:{missing[0]} --> ... <!-- /results:{missing[0]} -->")
-    return MARKER.sub(lambda m: f"<!-- results:{m['name']} -->\n{wrap(BLOCKS[m['name']](results))}\n"
+    return MARKER.sub(lambda m: f"<!-- results:{m['name']} -->\n{wrap(_block(m['name'], results))}\n"
                                 f"<!-- /results:{m['name']} -->", text)
+
+
+def _block(name: str, results: Path) -> str:
+    """One block's rendering; a results file of the wrong shape (a field missing or of another type) is a
+    ResultsError naming the block and the file it was reading, not a traceback."""
+    formats.READ.clear()
+    try:
+        return BLOCKS[name](results)
+    except ResultsError:
+        raise
+    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:
+        where = formats.READ[-1] if formats.READ else results
+        what = f"missing field {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+        raise ResultsError(f"block '{name}': {where} does not have the shape it needs ({what})") from None
 
 
 def first_difference(text: str, results: Path = RESULTS) -> str | None:

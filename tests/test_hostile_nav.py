@@ -172,3 +172,25 @@ def test_show_attention_refuses_a_directory_as_out(capsys, tmp_path):
     refused(capsys, show_attention.main, ["--backbone", str(backbone), "--frame", str(tmp_path / "f.png"),
                                           "--resolution", "32", "--out", str(tmp_path / "bb")], "--out")
     assert tree_digest(tmp_path) == before
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda m: m.pop("class_names"), "field 'class_names' is missing or not a list of names (edited?)"),
+    (lambda m: m.pop("resolution"), "field 'resolution' is None, not a positive int (edited?)"),
+    (lambda m: m.update(resolution="32"), "field 'resolution' is '32', not a positive int (edited?)"),
+    (lambda m: m.update(class_names=m["class_names"][:-1]), "6 class names for a head of 7 classes (edited?)"),
+])
+def test_a_model_json_lacking_or_mismatching_a_field_is_refused_in_one_line(capsys, model, tmp_path, edit, says):
+    import json
+
+    out = tmp_path / "model"
+    segmenter.save(out, model.params, model.config, model.class_names, model.resolution, {})
+    record = json.loads((out / "model.json").read_text())
+    edit(record)
+    (out / "model.json").write_text(json.dumps(record))
+    folder = _frames_folder(tmp_path)
+    before = tree_digest(tmp_path)
+    refused(capsys, nav_run.main, ["--run", str(out), "--source", str(folder)], f"{out / 'model.json'}: {says}")
+    with pytest.raises(segmenter.store.CheckpointFormatError, match="edited"):
+        segmenter.load(out)
+    assert tree_digest(tmp_path) == before

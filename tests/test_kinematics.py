@@ -1,5 +1,9 @@
 """dt-core's inverse kinematics against values worked out by hand, and its calibration file."""
 
+import math
+import re
+
+import numpy as np
 import pytest
 
 from nav.robot.kinematics import CalibrationError, Kinematics
@@ -58,17 +62,43 @@ def test_calibration_file(tmp_path):
 
 
 @pytest.mark.parametrize("text, fragment", [("gain: [1, 2\n", "is not YAML"), ("- 1\n- 2\n", "is not a mapping"),
-                                            ("gain: fast\n", "gain must be a number"),
+                                            ("gain: fast\n", "gain must be a finite number"),
+                                            ("gain: .inf\n", "gain must be a finite number, got inf"),
+                                            ("trim: -.inf\n", "trim must be a finite number, got -inf"),
+                                            ("baseline: .nan\n", "baseline must be a finite number, got nan"),
+                                            ("gain: 0\n", "gain must be positive, got 0"),
+                                            ("trim: 1.0\n", "trim must be within +-gain (1.0), got 1.0"),
                                             ("radius: 0\n", "radius must be positive"),
                                             ("limit: 1.5\n", "limit must be at most 1.0")])
 def test_bad_calibration(tmp_path, text, fragment):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
-    with pytest.raises(CalibrationError, match=fragment) as e:
+    with pytest.raises(CalibrationError, match=re.escape(fragment)) as e:
         Kinematics.from_file(path)
-    assert "\n" not in str(e.value)
+    assert "\n" not in str(e.value) and str(path) in str(e.value)
 
 
 def test_missing_calibration(tmp_path):
     with pytest.raises(CalibrationError, match="cannot read calibration .*nowhere.yaml"):
         Kinematics.from_file(tmp_path / "nowhere.yaml")
+
+
+def test_a_stop_is_zero_duty_under_every_accepted_calibration():
+    """Property over the accepted ranges: whatever calibration is accepted, (0, 0) sends (0, 0), and every
+    command gives finite duty cycles within the limit (a NaN would be clipped to full duty)."""
+    rng = np.random.default_rng(0)
+    extremes = {"gain": (1e-6, 1.0, 1e6), "baseline": (1e-6, 0.1, 1e6), "radius": (1e-6, 0.0318, 1e6),
+                "k": (1e-6, 27.0, 1e6), "limit": (1e-6, 0.5, 1.0), "v_max": (1e-6, 1.0, 1e6),
+                "omega_max": (1e-6, 8.0, 1e6)}
+    tried = 0
+    for _ in range(400):
+        values = {name: float(rng.choice(choices)) * float(rng.uniform(0.5, 1.0)) for name, choices in extremes.items()}
+        values["limit"] = min(values["limit"], 1.0)
+        values["trim"] = float(rng.uniform(-0.999, 0.999)) * values["gain"]
+        kin = Kinematics(**values)
+        assert kin.wheels(0.0, 0.0) == (0.0, 0.0), values
+        for v, omega in ((1e9, -1e9), (-0.3, 8.0), (float(rng.normal()), float(rng.normal()))):
+            left, right = kin.wheels(v, omega)
+            assert all(math.isfinite(w) and abs(w) <= kin.limit for w in (left, right)), (values, v, omega)
+        tried += 1
+    assert tried == 400

@@ -174,3 +174,25 @@ def test_peer_table_compares_with_the_fastest_f32_peer_and_openvinos_default():
     assert "ONNX Runtime 1.32.0" in lines[1] and "OpenVINO 2026.4.1 (its default precision here: bf16)" in lines[1]
     assert lines[5] == ("| ViT 1 block | 240 | 50.0 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "
                         "(ONNX Runtime) | 0.80 (0.70-0.90) | 31% |")
+
+
+@pytest.mark.parametrize("name, text, says", [
+    ("bench.json", "[1, 2]\n", "bench.json is not a JSON object"),
+    ("profile_step.json", '{"command": "python -m nav.bench.profile_step", "rows": 5}\n',
+     "block 'profile': {results}/profile_step.json does not have the shape it needs (TypeError"),
+    ("parity.json", '{"command": "python -m convert.parity_report"}\n',
+     "block 'parity': {results}/parity.json does not have the shape it needs (missing field"),
+])
+def test_render_check_refuses_a_results_file_of_the_wrong_shape_in_one_line(tmp_path, capsys, name, text, says):
+    results = tmp_path / "results"
+    shutil.copytree(ROOT / "results", results)
+    (results / name).write_text(text)
+    readme = tmp_path / "README.md"
+    readme.write_text((ROOT / "README.md").read_text())
+    before = readme.read_bytes()
+    for extra in (["--check"], []):
+        assert render.main([*extra, "--readme", str(readme), "--results", str(results)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("results.render: error: ") and \
+            says.format(results=results) in err[0], err
+    assert readme.read_bytes() == before

@@ -58,6 +58,10 @@ def test_refusals(params, tmp_path):
         vitjax.load(tmp_path / "m")
     meta["head"]["num_classes"] = 5  # the stored params have 3
     (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(store.CheckpointFormatError, match=r"3 class names for a head of 5 classes \(edited\?\)"):
+        vitjax.load(tmp_path / "m")
+    meta["class_names"] = list("abcde")  # names and config agree: the params' shapes are what is wrong
+    (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
     with pytest.raises(store.CheckpointFormatError, match=r"does not match model.json: mis-shaped 2 keys: "
                                                          r"head.0.bias \(3,\) \(expected \(5,\)\)"):
         vitjax.load(tmp_path / "m")

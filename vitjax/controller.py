@@ -81,7 +81,7 @@ def region_coverage(gh: int, gw: int, config: ControllerConfig):
     The deployed agent worked on the class map upsampled to display x display pixels; each factor is the
     fraction of a patch's display pixels inside the region of interest (rows from int(roi_start * display)
     down) and inside the half (columns < display/2 or >= display/2). numpy, so that a numpy controller (the
-    PyTorch pipeline of nav/bench.py) shares these maths with `navigation_masks`."""
+    PyTorch pipeline of nav/bench/pipelines.py) shares these maths with `navigation_masks`."""
     d = config.display
     rows = _coverage(gh, d, int(config.roi_start * d), d)[:, None]
     left_cols = _coverage(gw, d, 0, d / 2)[None, :]

@@ -139,6 +139,23 @@ def load(run_dir, *, execution: Execution | None = None, **execution_fields) -> 
         config = SegmenterConfig(backbones.from_record(meta), heads.HeadConfig.from_record(meta["head"]))
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise store.CheckpointFormatError(f"{model_dir / 'model.json'} has an invalid config: {e}") from None
+    class_names, resolution = _names_and_resolution(model_dir / "model.json", meta, config)
     params = store.load_params(model_dir, store.SEGMENTER, param_tree.flatten(param_shapes(config)))
     ex = execution_lib.resolve(execution).replace(**execution_fields)
-    return Segmenter(params, config, tuple(meta["class_names"]), int(meta["resolution"]), meta.get("source", {}), ex)
+    return Segmenter(params, config, class_names, resolution, meta.get("source", {}), ex)
+
+
+def _names_and_resolution(path: Path, meta: dict, config: SegmenterConfig) -> tuple[tuple[str, ...], int]:
+    """model.json's class names (one per head output) and training resolution, or CheckpointFormatError (one line
+    naming the file and the field): a head with more outputs than names would drive on classes nobody named."""
+    names = meta.get("class_names")
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise store.CheckpointFormatError(f"{path}: field 'class_names' is missing or not a list of names (edited?)")
+    if len(names) != config.head.num_classes:
+        raise store.CheckpointFormatError(f"{path}: {len(names)} class names for a head of "
+                                          f"{config.head.num_classes} classes (edited?)")
+    resolution = meta.get("resolution")
+    if not isinstance(resolution, int) or isinstance(resolution, bool) or resolution < 1:
+        raise store.CheckpointFormatError(f"{path}: field 'resolution' is {resolution!r}, not a positive int "
+                                          "(edited?)")
+    return tuple(names), resolution

@@ -19,6 +19,7 @@ A calibration file is the YAML dt-core saves to /data/config/calibrations/kinema
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 FIELDS = ("gain", "trim", "baseline", "radius", "k", "limit", "v_max", "omega_max")
@@ -42,13 +43,16 @@ class Kinematics:
     def __post_init__(self):
         for name in FIELDS:
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or value != value:
-                raise CalibrationError(f"kinematics {name} must be a number, got {value!r}")
-        for name in ("baseline", "radius", "k", "limit", "v_max", "omega_max"):
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                # infinity too: a stop (0, 0) times an infinite gain is NaN, which the clip would turn into full duty
+                raise CalibrationError(f"kinematics {name} must be a finite number, got {value!r}")
+        for name in ("gain", "baseline", "radius", "k", "limit", "v_max", "omega_max"):
             if getattr(self, name) <= 0:
                 raise CalibrationError(f"kinematics {name} must be positive, got {getattr(self, name)}")
         if self.limit > 1.0:  # the motor driver's duty cycle range; DifferentialPWM refuses more
             raise CalibrationError(f"kinematics limit must be at most 1.0, got {self.limit}")
+        if abs(self.trim) >= self.gain:  # gain -/+ trim must keep both wheels turning the commanded way
+            raise CalibrationError(f"kinematics trim must be within +-gain ({self.gain}), got {self.trim}")
 
     def wheels(self, v: float, omega: float) -> tuple[float, float]:
         """(left, right) duty cycles for a body command (v m/s, omega rad/s)."""
@@ -75,7 +79,10 @@ class Kinematics:
         if not isinstance(data, dict):
             raise CalibrationError(f"calibration {path} is not a mapping of kinematics parameters")
         values = {name: data[name] for name in FIELDS if name in data}
-        return cls.with_overrides(cls(**values), **overrides)
+        try:
+            return cls.with_overrides(cls(**values), **overrides)
+        except CalibrationError as e:
+            raise CalibrationError(f"calibration {path}: {e}") from None
 
     @staticmethod
     def with_overrides(base: "Kinematics", **overrides) -> "Kinematics":

@@ -24,15 +24,20 @@ momentum), curves.json and curves.png, checkpoints/ (the latest epoch's full sta
 backbone/ (the teacher's backbone: `train.run --init` and `vitjax.vit.load` take it), dino/ (student, teacher and
 centre, vitjax/dino_model.py) and, where torch is installed, checkpoint.pth in DINO's own layout
 (convert/flax_to_dino.py). Bad input (a missing or empty --frames, a foreign or busy --out, bad settings) is one
-line on stderr and exit code 2; --out belongs to one process at a time (train/run_lock.py).
+line on stderr and exit code 2; --out belongs to one process at a time (train/run_lock.py). --resume continues a
+run as it was started: config.json keeps a second copy of the settings that shape the results ("started_with"), and
+a setting edited since is refused naming the field (train/pretrain/config.py). What the video decoders print while
+the frames are read (FFmpeg's "moov atom not found") is dropped when the frames are refused: the one line says it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -237,6 +242,31 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
             "frames": len(frames), "steps": cfg.epochs * niter}
 
 
+@contextlib.contextmanager
+def decoders_quiet_on_refusal():
+    """The process's stderr (fd 2) held aside while the frames are read: OpenCV's video backends print there from
+    C (FFmpeg's "moov atom not found", the AVI reader's "Unexpected element"), beside the one line of a refusal.
+    Dropped when the block raises (the refusal names the file), passed on when it succeeds (a warning about a
+    partly damaged file stays visible)."""
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as held:
+        saved = os.dup(2)
+        os.dup2(held.fileno(), 2)
+        ok = False
+        try:
+            yield
+            ok = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                said = held.read()
+                if said:
+                    os.write(2, said)
+
+
 def _ours_or_empty(resume: bool):
     def owner(path: Path) -> str | None:
         if not path.is_dir():
@@ -265,7 +295,8 @@ def main(argv=None) -> int:
             source = cfg.frames
             if sim_frames.frame_count(source) is not None:  # --frames sim:N: rendered once into --out
                 source = sim_frames.ensure(source, out, cfg.seed)
-            frames = frame_source.read_frames(source, cfg.video_every)
+            with decoders_quiet_on_refusal():
+                frames = frame_source.read_frames(source, cfg.video_every)
             result = run(cfg, out, frames, args.resume, args.kill_at_step)
     except REFUSED as e:
         print(f"train.pretrain: error: {e}", file=sys.stderr)

@@ -2,7 +2,11 @@
 
 `--preset cpu` changes the defaults of the flags not given explicitly (a 3-block ViT-S/8 on small crops, a small
 head, a few epochs: minutes on a laptop CPU). RUN/config.json is the dataclass as JSON; `--resume` reads it back
-strictly (every field present with its type, nothing unknown: one line naming the problem otherwise). The machinery
+strictly (every field present with its type, nothing unknown: one line naming the problem otherwise), and compares
+the settings that shape the results (all but the resumable frames, video_every, workers) with the copy config.json
+keeps of them under "started_with", written with the run and left alone by an edit of the settings: a difference is
+refused naming the field (--resume continues a run as it was started; a run from before the copy resumes as it
+did). A config.json of another command (train.run's) is refused as such. The machinery
 (flags, presets, the strict read, --resume's rules, the atomic write) is cli/settings.py's, shared with train.run's
 settings; what is train.pretrain's own is here: the dataclass, the presets, the value rules (`check`) and the
 fields added since runs were first written (`ADDED_FIELDS`).
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 from cli import settings
@@ -86,8 +91,9 @@ ADDED_FIELDS = {"patch_loss_weight": 0.0, "mask_prob": 0.5, "mask_ratio": (0.1, 
 PRESETS = {"cpu": {"blocks": 3, "out_dim": 4096, "head_hidden": 512, "bottleneck": 128, "epochs": 10,
                    "batch_size": 16, "warmup_epochs": 1, "global_size": 64, "local_size": 32,
                    "local_crops_number": 4, "workers": 2}}
-SCHEMA = settings.Schema(PretrainConfig, prog="python -m train.pretrain", presets=PRESETS,
-                         added=ADDED_FIELDS)  # checks the presets: a typo in one fails at import
+STARTED_WITH = "started_with"  # config.json's copy of the result-shaping settings (trained_with), for --resume
+SCHEMA = settings.Schema(PretrainConfig, prog="python -m train.pretrain", presets=PRESETS, added=ADDED_FIELDS,
+                         info_keys=(STARTED_WITH,))  # checks the presets: a typo in one fails at import
 FIELDS = SCHEMA.fields
 REQUIRED = SCHEMA.required  # unless --resume
 RESUMABLE = SCHEMA.resumable
@@ -149,14 +155,76 @@ def read(path) -> PretrainConfig:
     return cfg
 
 
+def _as_json(value):
+    """A value as config.json holds it (tuples as lists)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def trained_with(cfg: PretrainConfig) -> dict:
+    """The settings that shape a run's results: all but those --resume may change (frames, video_every, workers).
+    config.json keeps them twice: as the settings, and under "started_with", the copy an edit of the settings does
+    not touch (train.run keeps its own in its "model" record)."""
+    return {name: _as_json(getattr(cfg, name)) for name in SCHEMA.settings if name not in RESUMABLE}
+
+
+def _same(a, b) -> bool:
+    """JSON values equal as config.json spells them: 1 and 1.0 alike, but a bool is never a number."""
+    if isinstance(a, list) or isinstance(b, list):
+        return isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and all(map(_same, a, b))
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    return a == b
+
+
+def check_unchanged(path, cfg: PretrainConfig, info: dict) -> None:
+    """--resume continues a run as it was started: a result-shaping setting that differs from config.json's
+    "started_with" copy is refused, named. A run from before the copy has none: nothing to compare."""
+    if STARTED_WITH not in info:
+        return
+    recorded = info[STARTED_WITH]
+    if not isinstance(recorded, dict):
+        raise ConfigError(f"{path}: field {STARTED_WITH!r} is {recorded!r}, not an object (edited?)")
+    recorded = {**{k: _as_json(v) for k, v in ADDED_FIELDS.items()}, **recorded}
+    for name, value in trained_with(cfg).items():
+        if name not in recorded:
+            raise ConfigError(f"{path}: field '{STARTED_WITH}.{name}' is missing (edited?)")
+        if not _same(value, recorded[name]):
+            raise ConfigError(f"{path}: field {name!r} is {value!r}, but the run was started with "
+                              f"{recorded[name]!r} (edited? --resume continues a run as it was started)")
+
+
+def _refuse_foreign(path: Path) -> None:
+    """--resume of a directory whose config.json is another command's (train.run's: no 'frames', fields of its
+    own): one line saying so, before the strict read names the first field it does not know."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return  # unreadable, not UTF-8 or not JSON: the strict read says which
+    if not isinstance(saved, dict) or "frames" in saved:
+        return
+    unknown = [k for k in saved if k not in FIELDS and k != STARTED_WITH]
+    if not unknown:
+        return  # ours with 'frames' deleted: the strict read names it missing
+    named = ", ".join(map(repr, unknown[:3])) + (f" and {len(unknown) - 3} more" if len(unknown) > 3 else "")
+    theirs = "; it is train.run's: resume it with python -m train.run" if {"data", "model"} <= set(saved) else ""
+    raise ConfigError(f"--resume: {path} is not a train.pretrain run's config.json (no field 'frames'; fields "
+                      f"{named}{theirs})")
+
+
 def resolve(args: argparse.Namespace) -> PretrainConfig:
-    """Flags -> config: config.json with --resume (only resumable flags may be given), else flags > preset >
-    defaults."""
+    """Flags -> config: config.json with --resume (only resumable flags may be given; the result-shaping settings
+    as the run was started, check_unchanged), else flags > preset > defaults."""
+    path = Path(args.out) / settings.CONFIG_FILE
+    if args.resume:
+        _refuse_foreign(path)
     cfg = SCHEMA.resolve(args, check_saved=_check_saved)
+    if args.resume:
+        check_unchanged(path, cfg, SCHEMA.read(path)[1])
     check(cfg)  # the flags given (on --resume: the resumable ones, over values config.json passed with)
     return cfg
 
 
 def write(cfg: PretrainConfig, out: Path) -> None:
-    """RUN/config.json: every field (tuples as lists), written whole or not at all."""
-    settings.write_json(Path(out) / settings.CONFIG_FILE, dataclasses.asdict(cfg))
+    """RUN/config.json: every field (tuples as lists) and the "started_with" copy of the result-shaping ones,
+    written whole or not at all."""
+    settings.write_json(Path(out) / settings.CONFIG_FILE, dataclasses.asdict(cfg) | {STARTED_WITH: trained_with(cfg)})
