@@ -97,7 +97,7 @@ def test_two_runs_started_together_one_trains_the_other_is_refused(race):
     assert sorted(codes) == [0, 2], [(p.returncode, err[-2000:]) for p, _, err in results]
     winner = codes.index(0)
     loser = results[1 - winner]
-    busy = f"{out} is in use by another train.run (pid {results[winner][0].pid}); wait for it to end or stop it"
+    busy = f"{out} is in use by another train.pretrain (pid {results[winner][0].pid}); wait for it to end or stop it"
     held = f"--out {out} already holds a run; pass --resume to continue it or choose another --out; refusing to " \
            "replace it"
     lines = [line for line in loser[2].splitlines() if line.strip()]
@@ -132,7 +132,7 @@ def test_a_live_run_refuses_a_second_run_and_a_resume_and_a_sigkill_frees_it(env
     try:
         before = _wait_until_settled(holder, out)
         _refused(capfd, ["--out", out, "--resume"],
-                 f"{out} is in use by another train.run (pid {holder.pid}); wait for it to end or stop it")
+                 f"{out} is in use by another train.pretrain (pid {holder.pid}); wait for it to end or stop it")
         _refused(capfd, ["--frames", many, "--out", out, *TINY, "--seed", 1],
                  f"--out {out} already holds a run; pass --resume to continue it or choose another --out; refusing "
                  "to replace it")

@@ -70,8 +70,9 @@ def _mkdirs(directory: Path) -> list:
     return made
 
 
-def acquire(run_dir, *, create: bool) -> Lock:
-    """Take RUN/.lock. create: make RUN (and parents) if missing, else FileNotFoundError. RunInUse if held."""
+def acquire(run_dir, *, create: bool, command: str = "train.run") -> Lock:
+    """Take RUN/.lock. create: make RUN (and parents) if missing, else FileNotFoundError. RunInUse if held
+    (`command` names the kind of run in the message)."""
     run_dir = Path(run_dir)
     path = run_dir / LOCK_NAME
     made_dirs = []
@@ -96,7 +97,7 @@ def acquire(run_dir, *, create: bool) -> Lock:
         except BlockingIOError:
             pid = holder_pid(fd)
             os.close(fd)
-            raise RunInUse(f"{run_dir} is in use by another train.run "
+            raise RunInUse(f"{run_dir} is in use by another {command} "
                            f"(pid {pid if pid is not None else 'unknown'}); wait for it to end or stop it") from None
         except BaseException:
             os.close(fd)
@@ -127,8 +128,8 @@ def release(lock: Lock) -> None:
 
 
 @contextlib.contextmanager
-def hold(run_dir, *, create: bool):
-    lock = acquire(run_dir, create=create)
+def hold(run_dir, *, create: bool, command: str = "train.run"):
+    lock = acquire(run_dir, create=create, command=command)
     try:
         yield lock
     finally:

@@ -290,7 +290,7 @@ def main(argv=None) -> int:
             raise pretrain_config.ConfigError(f"--resume: {out / 'config.json'} does not exist (nothing to resume)")
         inputs = [("--frames", args.frames)] if args.frames and sim_frames.frame_count(args.frames) is None else []
         check_output(out, overwrite=True, owner=_ours_or_empty(args.resume), inputs=inputs, flag="--out")
-        with run_lock.hold(out, create=not args.resume):
+        with run_lock.hold(out, create=not args.resume, command="train.pretrain"):
             cfg = pretrain_config.resolve(args)
             source = cfg.frames
             if sim_frames.frame_count(source) is not None:  # --frames sim:N: rendered once into --out
