@@ -151,8 +151,8 @@ def _check(p, a, outer: int, inner: int) -> str:
         p.error(bad)
     if a.latency_frames is not None and not 1 <= a.latency_frames <= 300:
         p.error(f"--latency-frames must be 1..300, got {a.latency_frames}")
-    if not a.max_seconds > 0:
-        p.error(f"--max-seconds must be > 0, got {a.max_seconds}")
+    if not (math.isfinite(a.max_seconds) and a.max_seconds > 0):
+        p.error(f"--max-seconds must be a finite number > 0, got {a.max_seconds}")
     map_name = a.map or harness.SCENES[a.scene]
     try:
         harness.map_path(map_name)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -44,8 +45,14 @@ def _log_only(path) -> str | None:
     return None if ok else "is not a command log written by python -m nav.run"
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
+        print(f"nav.run: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m nav.run", description=__doc__.split("\n")[0])
+    parser = _Parser(prog="python -m nav.run", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True, type=Path, help="training run directory (or its model/)")
     parser.add_argument("--source", required=True,
                         help="sim[:MAP], duckiebot:NAME, a video file, a camera index, or a folder")
@@ -74,8 +81,10 @@ def main(argv=None) -> int:
 
     log = lambda msg: print(f"nav.run: {msg}", file=sys.stderr, flush=True)
     try:
-        if args.rate <= 0:
-            raise ValueError(f"--rate must be positive, got {args.rate}")
+        for flag in ("--rate", "--reconnect-timeout", "--command-timeout"):  # inf and nan too, before the model
+            value = getattr(args, flag[2:].replace("-", "_"))
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{flag} must be a finite number > 0, got {value}")
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be at least 1, got {args.frames}")
         inputs = [("--run", args.run)] + ([("--source", args.source)] if Path(args.source).exists() else [])

@@ -170,15 +170,21 @@ def _video(path: Path, fourcc: str) -> bytes:
 NO_IMAGES = "no images (.jpg, .jpeg, .png, .bmp) or videos in the folder"
 
 
-@pytest.mark.parametrize("case", ["empty", "text files", "a text file named .jpg", "a truncated .mp4",
-                                  "a truncated .avi"])
+@pytest.mark.parametrize("case", ["empty", "text files", "a text file named .jpg", "a truncated .jpg",
+                                  "a truncated .mp4", "a truncated .avi"])
 def test_frames_with_nothing_to_learn_from_are_one_line(case, tmp_path, capfd):
     if case in ("empty", "text files"):
         frames = _folder(tmp_path / "frames", {} if case == "empty" else {"notes.txt": b"hi", "poses.csv": b"1,2"})
         message = f"--frames {frames}: {NO_IMAGES}"
     elif case == "a text file named .jpg":
         frames = _folder(tmp_path / "frames", {"0001.jpg": b"not a jpeg"})
-        message = f"--frames: cannot read image {frames / '0001.jpg'} (damaged or not an image)"
+        message = (f"--frames: cannot read image {frames / '0001.jpg'} (damaged or not an image): not an image "
+                   "OpenCV can decode (it starts with 6e 6f 74 20 61 20 6a 70)")
+    elif case == "a truncated .jpg":  # OpenCV's imread would give a grey-filled frame and libjpeg a warning line
+        ok, jpeg = cv2.imencode(".jpg", np.full((32, 32, 3), 90, np.uint8))
+        frames = _folder(tmp_path / "frames", {"0001.jpg": jpeg.tobytes()[:200]})
+        message = (f"--frames: cannot read image {frames / '0001.jpg'} (damaged or not an image): truncated JPEG: "
+                   "it ends before its end-of-image marker (FF D9), cut short or still being written")
     else:  # a video cut short: FFmpeg ("moov atom not found") or the AVI reader ("Unexpected element") print in C
         suffix, fourcc = (".mp4", "mp4v") if case.endswith(".mp4") else (".avi", "MJPG")
         data = _video(tmp_path / f"whole{suffix}", fourcc)

@@ -22,8 +22,6 @@ import dataclasses
 import logging
 import os
 import re
-import sys
-import warnings
 from pathlib import Path
 
 import jax
@@ -58,48 +56,7 @@ def reason(error: BaseException) -> str:
     return first if len(first) <= 300 else first[:297] + "..."
 
 
-_ORBAX = f"{os.sep}orbax{os.sep}"
-
-
-def _is_orbax_leftover(unraisable) -> bool:
-    """A report of a failed orbax operation's leftovers: a callback into its closed event loop, or one of its
-    coroutines garbage-collected with the failure it already raised to us."""
-    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
-        return True
-    code = getattr(unraisable.object, "cr_code", None)
-    return code is not None and _ORBAX in code.co_filename
-
-
-def _not_an_orbax_task_report(record: logging.LogRecord) -> bool:
-    """asyncio logs "Task exception was never retrieved" for each of a failed orbax read's parallel tasks when the
-    task is collected, sometimes epochs later; the failure itself was raised to us."""
-    text = record.getMessage()
-    return not ("exception was never retrieved" in text and _ORBAX in text)
-
-
-def quiet_orbax_leftovers() -> None:
-    """Process-wide: drop the reports tensorstore and asyncio print after an orbax operation failed.
-
-    When a save or load fails, orbax closes its event loop while tensorstore still has callbacks queued for it;
-    each one then fails and is reported through sys.unraisablehook as a bare "Event loop is closed" traceback,
-    dozens of them; its coroutines and tasks that held the failure are reported again when collected ("Exception
-    ignored in: <coroutine ...>", asyncio's "Task exception was never retrieved"). All of that comes after the
-    real error was raised (and reported by us on one line). Every other report passes."""
-    previous = sys.unraisablehook
-    if getattr(previous, "_drops_orbax_leftovers", False):
-        return
-
-    def hook(unraisable):
-        if not _is_orbax_leftover(unraisable):
-            previous(unraisable)
-
-    hook._drops_orbax_leftovers = True
-    sys.unraisablehook = hook
-    logging.getLogger("asyncio").addFilter(_not_an_orbax_task_report)
-    # A failed restore leaves orbax's per-array device_put coroutine unstarted; when the collector finds it (at
-    # exit, so only sometimes) Python warns "coroutine '..._index_and_device_put' was never awaited".
-    warnings.filterwarnings("ignore", message=r"coroutine '.*_index_and_device_put' was never awaited",
-                            category=RuntimeWarning)
+quiet_orbax_leftovers = store.quiet_orbax_leftovers  # one definition: the store's, which every reader uses
 
 
 @contextlib.contextmanager

@@ -9,12 +9,19 @@ format and version, every expected key with its exact shape, nothing extra) and 
 `CheckpointFormatError` with a one-line message. Writing is atomic: a temporary sibling directory renamed into
 place, so an existing DIR is either left untouched or replaced whole; it is replaced only when it is empty or
 holds exactly a checkpoint of the same format (vitjax/atomic_dir.py's overwrite rule), else `OutputRefused`.
+A failed orbax operation's leftover reports (tracebacks printed later, up to interpreter exit) are dropped
+process-wide before orbax first runs (`quiet_orbax_leftovers`), so the one-line error stays the only line.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
+import os
+import re
+import sys
+import warnings
 from pathlib import Path
 
 import jax
@@ -47,6 +54,63 @@ SEGMENTER = Format("vitjax.segmenter", 1, "model.json",
                    "{path} holds no trained model (no model.json; has training finished?)")
 
 
+_ORBAX = f"{os.sep}orbax{os.sep}"
+
+
+def _is_orbax_leftover(unraisable) -> bool:
+    """A report of a failed orbax operation's leftovers: a callback into its closed event loop, or one of its
+    coroutines garbage-collected with the failure it already raised to us."""
+    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+        return True
+    code = getattr(unraisable.object, "cr_code", None)
+    return code is not None and _ORBAX in code.co_filename
+
+
+# how tensorstore spells a failure (an absl status code first): "DATA_LOSS: Error opening "zarr3" driver: ..."
+_TENSORSTORE_STATUS = re.compile(r"(CANCELLED|UNKNOWN|INVALID_ARGUMENT|DEADLINE_EXCEEDED|NOT_FOUND|ALREADY_EXISTS|"
+                                 r"PERMISSION_DENIED|RESOURCE_EXHAUSTED|FAILED_PRECONDITION|ABORTED|OUT_OF_RANGE|"
+                                 r"UNIMPLEMENTED|INTERNAL|UNAVAILABLE|DATA_LOSS|UNAUTHENTICATED): ")
+
+
+def _not_an_orbax_task_report(record: logging.LogRecord) -> bool:
+    """asyncio logs "Task exception was never retrieved" for each of a failed orbax read's parallel tasks when the
+    task is collected (during the load, or at exit); the failure itself was raised to us. Such a task is an
+    orbax coroutine, or a bare wrapper of a tensorstore future (`_wrap_awaitable`, no orbax frame in sight)
+    holding tensorstore's status error."""
+    text = record.getMessage()
+    if "exception was never retrieved" not in text:
+        return True
+    error = record.exc_info[1] if record.exc_info else None
+    return not (_ORBAX in text or (error is not None and _TENSORSTORE_STATUS.match(str(error))))
+
+
+def quiet_orbax_leftovers() -> None:
+    """Process-wide, once: drop the reports tensorstore and asyncio print after an orbax operation failed.
+
+    When a load (a damaged data file) or a save fails, orbax closes its event loop while tensorstore still has
+    callbacks queued for it; each then fails and is reported through sys.unraisablehook as a bare "Event loop
+    is closed" traceback, often at interpreter exit; its coroutines and tasks that held the failure are reported
+    again when collected. All of that comes after the real error was raised (and reported by the CLI on one
+    line). Every other report passes. The one definition: train/checkpoints.py (the training checkpoints) uses
+    it too."""
+    asyncio_log = logging.getLogger("asyncio")
+    if _not_an_orbax_task_report not in asyncio_log.filters:
+        asyncio_log.addFilter(_not_an_orbax_task_report)
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_orbax_leftovers", False):
+        return
+
+    def hook(unraisable):
+        if not _is_orbax_leftover(unraisable):
+            previous(unraisable)
+
+    hook._drops_orbax_leftovers = True
+    sys.unraisablehook = hook
+    # a failed restore leaves orbax's per-array device_put coroutine unstarted; collected at exit, Python warns
+    warnings.filterwarnings("ignore", message=r"coroutine '.*_index_and_device_put' was never awaited",
+                            category=RuntimeWarning)
+
+
 def check_shapes(params, expected: dict, what: str) -> None:
     """Raise unless `params` has exactly the flat {name: shape} `expected`; `what` names the expectation."""
     found = param_tree.shapes(params) if isinstance(params, dict) else {}
@@ -65,6 +129,7 @@ def save(out_dir, params, fmt: Format, record: dict, *, overwrite: bool = False)
     """Write `params` and the record (format fields added) to `out_dir` atomically; returns the directory."""
     import orbax.checkpoint as ocp
 
+    quiet_orbax_leftovers()
     host = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
     record = {"format": fmt.name, "format_version": fmt.version, **record}
     try:
@@ -101,6 +166,7 @@ def load_params(directory, fmt: Format, expected: dict):
     directory = Path(directory)
     if not (directory / "params").is_dir():
         raise CheckpointFormatError(f"{directory} has no params/ checkpoint")
+    quiet_orbax_leftovers()  # a damaged data file: the error below is the only line, also at exit
     try:
         params = ocp.v1.load((directory / "params").absolute())  # orbax wants absolute paths; numpy leaves
     except Exception as e:  # orbax raises many types for a damaged checkpoint; report it on one line

@@ -161,8 +161,14 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
+        print(f"profile_step: error: {message}", file=sys.stderr)
+        sys.exit(EXIT_REFUSED)
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m " + MODULE, description=__doc__.split("\n")[0])
+    p = _Parser(prog="python -m " + MODULE, description=__doc__.split("\n")[0])
     p.add_argument("--depths", type=int, nargs="+", default=[1, 3])
     p.add_argument("--resolutions", type=int, nargs="+", default=[240, 480])
     p.add_argument("--bf16", action="store_true", help="profile the bf16 pipeline instead of float32")

@@ -90,23 +90,32 @@ class CaptureSource:
 
 
 class FolderSource:
+    """The images of a folder in name order, one per call. A file that is not a whole image (a truncated JPEG,
+    which OpenCV would fill with grey) gives None with `fault` naming it: the loop stops the wheels, as for a
+    lost camera, and goes on with the next file."""
+
     def __init__(self, folder: Path):
         self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.paths:
             raise SourceError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {folder}")
         self._next = 0
+        self.fault: str | None = None
 
     @property
-    def exhausted(self) -> bool:
-        return self._next >= len(self.paths)
+    def exhausted(self) -> bool:  # not while a bad last file's fault is still to be reported
+        return self._next >= len(self.paths) and self.fault is None
 
     def latest(self, timeout: float):
-        if self.exhausted:
+        self.fault = None
+        if self._next >= len(self.paths):
             return None
         path = self.paths[self._next]
         self._next += 1
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        try:
+            return read_frame(path)
+        except ValueError as e:
+            self.fault = f"bad frame: {e}"
+            return None
 
     def close(self):
         pass
@@ -181,11 +190,52 @@ def open_source(spec: str):
     raise SourceError(f"--source {spec!r} is not sim[:MAP], a camera index, a video file or a folder of images")
 
 
+def _jpeg_complete(data: bytes) -> bool:
+    """Whether a JPEG's bytes hold its end-of-image marker (FF D9) after the image's first scan. The header
+    segments are walked by their lengths (an EXIF thumbnail, with an FF D9 of its own, is skipped whole); the
+    entropy-coded data never holds FF D9 (an FF there is followed by 00 or a restart marker), so the first FF D9
+    after the first top-level start-of-scan is the image's end. Bytes after it (camera padding) are allowed."""
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker == 0xFF:  # a fill byte before a marker
+            i += 1
+        elif marker == 0xDA:  # start of scan
+            return data.find(b"\xff\xd9", i + 2) != -1
+        elif 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
+            i += 2
+        else:
+            i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return False
+
+
+def _truncated(data: bytes) -> str | None:
+    """Why an image file's bytes stop before its image does, or None. OpenCV decodes a truncated JPEG into a
+    grey-filled frame and libjpeg prints a warning line on stderr; a truncated PNG gives libpng error lines."""
+    if data[:3] == b"\xff\xd8\xff" and not _jpeg_complete(data):
+        return "truncated JPEG: no end-of-image marker (FF D9) after its image data"
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data.rfind(b"IEND\xaeB`\x82") == -1:
+        return "truncated PNG: no IEND chunk"
+    if data[:2] == b"BM" and len(data) >= 6 and len(data) < int.from_bytes(data[2:6], "little"):
+        return f"truncated BMP: {len(data)} of its {int.from_bytes(data[2:6], 'little')} bytes"
+    return None
+
+
 def read_frame(path) -> np.ndarray:
-    """One image file -> (H, W, 3) uint8 RGB; ValueError (one line) if it cannot be read as an image."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"cannot read an image from {path}")
+    """One image file -> (H, W, 3) uint8 RGB; ValueError (one line, naming the file) if it is not a whole image.
+    The bytes are checked for truncation before OpenCV decodes them (cv2.imdecode), so nothing of a codec's own
+    reaches stderr."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read an image from {path}: {e.strerror or e}") from None
+    why = "empty file" if not data else _truncated(data)
+    if why is None:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            why = "not an image OpenCV can decode"
+    if why:
+        raise ValueError(f"cannot read an image from {path}: {why}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 

@@ -3,9 +3,13 @@
 Shapes are drawn in file order, later shapes over earlier ones: polygon, rectangle, circle (centre and a
 point on the rim), line/linestrip (10 px wide) and point (radius 5). Label names must be the project's classes
 or `__ignore__` (id -1); anything else is refused before any file is written, naming each unknown label.
-Every shape is checked first, in every file: an object with a string `label`, and `points` a non-empty list
-of [x, y] pairs of finite numbers; a malformed one is refused naming the file and the shape's index.
-The image comes from the embedded `imageData` when present, else from `imagePath` beside the JSON file.
+Every shape is checked first, in every file: an object with a string `label`, a known `shape_type` (absent or
+null: polygon) and `points` a list of [x, y] pairs of finite numbers, as many as the type takes (polygon >= 3,
+rectangle and circle 2, line and linestrip >= 2, point 1), none more than one image size beyond the image's edge
+(so no circle radius or coordinate overflows the rasteriser); a malformed one is refused naming the file and the
+shape's index. `imageHeight` and `imageWidth` must be whole numbers 1..20000 and match the image.
+The image comes from the embedded `imageData` when present, else from `imagePath` beside the JSON file; a
+truncated or damaged one is refused (train.datasets.voc.decode_image), never imported as a grey-filled frame.
 """
 
 from __future__ import annotations
@@ -19,10 +23,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from train.datasets.voc import MAX_IMAGE_SIDE, decode_image
 from vitjax.classes import CLASS_ID, IGNORE_ID, IGNORE_NAME
 
 LINE_WIDTH = 10
 POINT_RADIUS = 5
+# shape_type -> (fewest, most) points; labelme's types (its "mask" and "points" are not rasterised by labelme2voc)
+POINT_COUNTS = {"polygon": (3, None), "rectangle": (2, 2), "circle": (2, 2), "line": (2, None),
+                "linestrip": (2, None), "point": (1, 1)}
 
 
 class LabelmeError(ValueError):
@@ -36,17 +44,27 @@ def label_id(name: str) -> int | None:
 def _read_image(doc: dict, json_path: Path) -> np.ndarray:
     if doc.get("imageData"):
         try:
-            data = np.frombuffer(base64.b64decode(doc["imageData"]), np.uint8)
+            data = base64.b64decode(doc["imageData"])
         except (binascii.Error, TypeError, ValueError):  # not base64, or not even a string
             raise LabelmeError(f"{json_path.name}: imageData is not base64 image data") from None
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
         source = "embedded imageData"
     else:
         image_path = json_path.parent / str(doc.get("imagePath", ""))
-        bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR) if image_path.is_file() else None
         source = str(image_path)
+        try:
+            data = image_path.read_bytes() if image_path.is_file() else None
+        except (OSError, ValueError) as e:  # no permission; a NUL in imagePath
+            raise LabelmeError(f"{json_path.name}: cannot read the image ({source}): "
+                               f"{getattr(e, 'strerror', None) or e}") from None
+        if data is None:
+            raise LabelmeError(f"{json_path.name}: cannot decode the image ({source}): no such file")
+    bgr, problem = decode_image(data)
     if bgr is None:
-        raise LabelmeError(f"{json_path.name}: cannot decode the image ({source})")
+        raise LabelmeError(f"{json_path.name}: cannot decode the image ({source}): {problem}")
+    height, width = image_size(doc, json_path)
+    if bgr.shape[:2] != (height, width):
+        raise LabelmeError(f"{json_path.name}: imageHeight x imageWidth say {height}x{width} but the image ({source}) "
+                           f"is {bgr.shape[0]}x{bgr.shape[1]}: the shapes were drawn on another image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -57,11 +75,32 @@ def _show(value, limit: int = 60) -> str:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, int):
+        return True  # any size: compared with the image's bounds before it becomes a float
+    return isinstance(v, float) and math.isfinite(v)
 
 
-def check_shape(shape, where: str) -> tuple[str, str, np.ndarray]:
-    """(label, shape_type, points (N, 2) float64) of one labelme shape; LabelmeError naming `where` otherwise."""
+def image_size(doc: dict, json_path: Path) -> tuple[int, int]:
+    """(imageHeight, imageWidth) of a labelme document, each a whole number 1..MAX_IMAGE_SIDE."""
+    size = []
+    for key in ("imageHeight", "imageWidth"):
+        if key not in doc or doc[key] is None:
+            raise LabelmeError(f"{json_path.name}: {key} is missing (labelme writes the image's size)")
+        v = doc[key]
+        if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+            v = int(v)  # 480.0 from another tool
+        if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= MAX_IMAGE_SIDE:
+            raise LabelmeError(f"{json_path.name}: {key} must be a whole number of pixels 1..{MAX_IMAGE_SIDE}, "
+                               f"got {_show(doc[key])}")
+        size.append(int(v))
+    return size[0], size[1]
+
+
+def check_shape(shape, where: str, size: tuple[int, int] | None = None) -> tuple[str, str, np.ndarray]:
+    """(label, shape_type, points (N, 2) float64) of one labelme shape; LabelmeError naming `where` otherwise.
+    size: the image's (height, width); points more than one image size beyond its edge are refused."""
     if not isinstance(shape, dict):
         raise LabelmeError(f"{where} is {_show(shape)}, not an object with a label and points")
     if "label" not in shape:
@@ -72,12 +111,24 @@ def check_shape(shape, where: str) -> tuple[str, str, np.ndarray]:
     kind = shape.get("shape_type") or "polygon"
     if not isinstance(kind, str):
         raise LabelmeError(f"{where}: shape_type must be a string, got {_show(kind)}")
+    if kind not in POINT_COUNTS:
+        raise LabelmeError(f"{where}: unsupported shape_type {_show(kind)} (known: {', '.join(POINT_COUNTS)})")
     if "points" not in shape:
         raise LabelmeError(f"{where} has no points")
     pts = shape["points"]
     if not (isinstance(pts, list) and pts
             and all(isinstance(p, list) and len(p) == 2 and all(map(_is_number, p)) for p in pts)):
         raise LabelmeError(f"{where}: points must be a non-empty list of [x, y] number pairs, got {_show(pts)}")
+    fewest, most = POINT_COUNTS[kind]
+    if len(pts) < fewest or (most is not None and len(pts) > most):
+        wanted = f"{fewest}" if fewest == most else f"at least {fewest}"
+        raise LabelmeError(f"{where}: a {kind} takes {wanted} point{'s' * (wanted != '1')}, got {len(pts)}")
+    if size is not None:
+        height, width = size
+        for j, (x, y) in enumerate(pts):
+            if not (-width <= x <= 2 * width and -height <= y <= 2 * height):
+                raise LabelmeError(f"{where}: point {j} {_show([x, y], 50)} lies far outside the {width}x{height} "
+                                   "image (more than one image size beyond its edge)")
     return label, kind, np.asarray(pts, np.float64)
 
 
@@ -87,7 +138,7 @@ def _draw(label: np.ndarray, kind: str, pts: np.ndarray, value: int, where: str)
         cv2.fillPoly(label, [ipts], value)
     elif kind == "rectangle" and len(ipts) == 2:
         cv2.rectangle(label, tuple(ipts[0]), tuple(ipts[1]), value, -1)
-    elif kind == "circle" and len(pts) == 2:
+    elif kind == "circle" and len(pts) == 2:  # check_shape bounds the rim point, so the radius fits an int
         radius = int(round(np.linalg.norm(pts[1] - pts[0])))
         cv2.circle(label, tuple(ipts[0]), radius, value, -1)
     elif kind in ("line", "linestrip"):
@@ -102,13 +153,15 @@ def load_shapes(json_path: Path) -> tuple[dict, list[tuple[str, str, np.ndarray]
     """(document, checked shapes) of one labelme JSON file; LabelmeError naming the file (and shape) otherwise."""
     try:
         doc = json.loads(json_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise LabelmeError(f"{json_path.name}: not valid JSON ({e})") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, a 5000-digit number; [[[[...
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise LabelmeError(f"{json_path.name}: not valid JSON ({text})") from None
     except OSError as e:  # a directory named x.json, no permission: an input problem, not a write failure
         raise LabelmeError(f"{json_path.name}: cannot read it ({e.strerror or e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("shapes"), list):
         raise LabelmeError(f"{json_path.name}: not a labelme file (no 'shapes' list)")
-    return doc, [check_shape(shape, f"{json_path.name} shape {k}") for k, shape in enumerate(doc["shapes"])]
+    size = image_size(doc, json_path)
+    return doc, [check_shape(shape, f"{json_path.name} shape {k}", size) for k, shape in enumerate(doc["shapes"])]
 
 
 def read_annotation(json_path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from train.datasets import voc
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
@@ -25,9 +27,15 @@ class FrameSourceError(ValueError):
 
 
 def _image(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """One image, checked whole as the labelled datasets' are (voc.decode_image: a truncated JPEG is refused, not
+    decoded into a grey-filled frame)."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise FrameSourceError(f"--frames: cannot read image {path} ({e.strerror or type(e).__name__})") from None
+    bgr, problem = voc.decode_image(data)
     if bgr is None:
-        raise FrameSourceError(f"--frames: cannot read image {path} (damaged or not an image)")
+        raise FrameSourceError(f"--frames: cannot read image {path} (damaged or not an image): {problem}")
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
