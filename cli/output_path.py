@@ -25,3 +25,28 @@ def check_writable(path, flag: str) -> Path:
     if path.exists() and not os.access(path, os.W_OK):
         raise ValueError(f"{flag} {path}: file is not writable")
     return path
+
+
+def check_image_writable(path, flag: str) -> Path:
+    """ValueError (one line naming `flag`) unless cv2.imwrite can write an image at `path`: a file extension OpenCV
+    has a writer for, not a directory, and a writable directory (or the nearest existing one, where the caller
+    makes the missing ones). Creates nothing; returns `path`."""
+    import cv2  # only for the image writers: the other checks need no OpenCV
+
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory")
+    if not path.suffix:
+        raise ValueError(f"{flag} {path}: no file extension; OpenCV picks the image format from it (.png, .jpg, ...)")
+    if not cv2.haveImageWriter(str(path)):
+        raise ValueError(f"{flag} {path}: OpenCV cannot write '{path.suffix}' images (use .png, .jpg, ...)")
+    parent = path.parent if str(path.parent) else Path(".")
+    while not parent.exists() and parent != parent.parent:  # where the missing directories would be made
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: directory {parent} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{flag} {path}: file is not writable")
+    return path

@@ -11,7 +11,6 @@ did. The PNG tiles the input, the mean over heads and each head's CLS-token atte
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 from nav.robot.frame_sources import read_frame
 from vitjax import attention_maps, preprocess, store, vit
 from cli.exit_codes import EXIT_REFUSED
-from cli.output_path import check_writable
+from cli.output_path import check_image_writable, check_writable
 from vitjax.resolution import check_resolution
 
 
@@ -53,27 +52,6 @@ def attention_sheet(rgb_resized: np.ndarray, maps: np.ndarray) -> np.ndarray:
     return np.concatenate(rows, axis=0)
 
 
-def check_image_out(path: Path, flag: str) -> None:
-    """ValueError (one line naming `flag`) unless cv2.imwrite can write an image at `path`: a file extension OpenCV
-    has a writer for, not a directory, and a writable directory (or the nearest existing one, where main makes
-    the missing ones). Creates nothing."""
-    if path.is_dir():
-        raise ValueError(f"{flag} {path}: is a directory")
-    if not path.suffix:
-        raise ValueError(f"{flag} {path}: no file extension; OpenCV picks the image format from it (.png, .jpg, ...)")
-    if not cv2.haveImageWriter(str(path)):
-        raise ValueError(f"{flag} {path}: OpenCV cannot write '{path.suffix}' images (use .png, .jpg, ...)")
-    parent = path.parent if str(path.parent) else Path(".")
-    while not parent.exists() and parent != parent.parent:  # where the missing directories would be made
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ValueError(f"{flag} {path}: {parent} is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{flag} {path}: directory {parent} is not writable")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ValueError(f"{flag} {path}: file is not writable")
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nav.show_attention", description=__doc__.split("\n")[0])
     parser.add_argument("--backbone", required=True, type=Path, help="directory from convert.dino_to_flax")
@@ -83,7 +61,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         check_resolution(args.resolution, "--resolution")
-        check_image_out(args.out, "--out")  # before anything loads or runs
+        check_image_writable(args.out, "--out")  # before anything loads or runs
         params, config = vit.load(args.backbone)
         rgb = read_frame(args.frame)
         args.out.parent.mkdir(parents=True, exist_ok=True)
