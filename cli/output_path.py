@@ -50,3 +50,16 @@ def check_image_writable(path, flag: str) -> Path:
     if path.exists() and not os.access(path, os.W_OK):
         raise ValueError(f"{flag} {path}: file is not writable")
     return path
+
+
+IMAGE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"II*\x00", b"MM\x00*")  # PNG, JPEG, BMP, TIFF
+
+
+def image_only(path) -> str | None:
+    """The owner rule of an image output (vitjax/atomic_dir.py): an existing file is replaced only when it is an
+    image (PNG, JPEG, BMP, TIFF or WebP by its first bytes, an earlier output), never another file."""
+    with open(path, "rb") as f:
+        head = f.read(12)
+    if head.startswith(IMAGE_MAGIC) or (head[:4] == b"RIFF" and head[8:12] == b"WEBP"):
+        return None
+    return "is not an image file"

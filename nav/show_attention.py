@@ -23,7 +23,8 @@ import numpy as np
 from nav.robot.frame_sources import read_frame
 from vitjax import attention_maps, preprocess, store, vit
 from cli.exit_codes import EXIT_REFUSED
-from cli.output_path import check_image_writable, check_writable
+from cli.output_path import check_image_writable, image_only
+from vitjax.atomic_dir import atomic_file, check_output
 from vitjax.resolution import check_resolution
 
 
@@ -62,11 +63,10 @@ def main(argv=None) -> int:
     try:
         check_resolution(args.resolution, "--resolution")
         check_image_writable(args.out, "--out")  # before anything loads or runs
+        check_output(args.out, overwrite=True, owner=image_only, inputs=_inputs(args), flag="--out")
         params, config = vit.load(args.backbone)
         rgb = read_frame(args.frame)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        check_writable(args.out, "--out")
-    except (ValueError, OSError, store.CheckpointFormatError) as e:  # OSError: --out's folder cannot be made
+    except (ValueError, OSError, store.CheckpointFormatError) as e:
         print(f"show_attention: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
 
@@ -88,11 +88,22 @@ def main(argv=None) -> int:
     print(f"tokens {tuple(tokens.shape)}, patch features {tuple(features.shape)}, CLS attention {tuple(attn.shape)}")
     print(f"first call (compile + run) {compile_s:.2f} s, then {run_s * 1e3:.1f} ms per frame on {jax.devices()[0]}")
     resized = cv2.resize(rgb, (r, r), interpolation=cv2.INTER_LINEAR)
-    if not cv2.imwrite(str(args.out), attention_sheet(resized, maps)):
-        print(f"show_attention: error: cannot write {args.out}", file=sys.stderr)
+    ok, encoded = cv2.imencode(args.out.suffix, attention_sheet(resized, maps))
+    try:  # whole or not at all; an existing --out is replaced only when it is an image (an earlier sheet)
+        if not ok:
+            raise OSError(f"cannot encode the sheet as {args.out.suffix}")
+        with atomic_file(args.out, overwrite=True, owner=image_only, inputs=_inputs(args), flag="--out") as tmp:
+            tmp.write_bytes(encoded.tobytes())
+    except (ValueError, OSError) as e:  # OSError: --out's folder cannot be made, or the disk is full
+        print(f"show_attention: error: cannot write {args.out}: {e}", file=sys.stderr)
         return 1
     print(f"wrote {args.out}")
     return 0
+
+
+def _inputs(args) -> list[tuple[str, Path]]:
+    """What --out must never replace."""
+    return [("--frame", args.frame), ("--backbone", args.backbone)]
 
 
 if __name__ == "__main__":

@@ -96,6 +96,26 @@ def test_show_attention_refuses_an_out_opencv_cannot_write(capfd, backbone, tmp_
     refused(capfd, show_attention.main, argv, "show_attention: error: " + says.format(out=out, tmp=tmp_path))
 
 
+def test_show_attention_never_writes_over_its_frame_or_a_foreign_file(capfd, backbone, tmp_path):
+    """--out equal to --frame, or an existing file that is not an image, is refused before the work; an earlier
+    sheet (an image) is replaced whole."""
+    frame = tmp_path / "frame.png"
+    cv2.imwrite(str(frame), cv2.imread(str(FRAME)))
+    (tmp_path / "notes.png").write_text("not an image\n")
+    before = tree_digest(tmp_path)
+    base = ["--backbone", str(backbone), "--frame", str(frame), "--resolution", "32", "--out"]
+    refused(capfd, show_attention.main, base + [str(frame)],
+            f"show_attention: error: --out {frame} is the input --frame {frame}; refusing to write over an input")
+    refused(capfd, show_attention.main, base + [str(tmp_path / "notes.png")],
+            f"show_attention: error: --out {tmp_path / 'notes.png'} is not an image file; refusing to replace it")
+    assert tree_digest(tmp_path) == before
+    sheet = tmp_path / "sheet.jpg"
+    sheet.write_bytes(FRAME.read_bytes())  # an earlier output: an image, replaced
+    assert show_attention.main(base + [str(sheet)]) == 0
+    assert cv2.imread(str(sheet)).shape == (64, 128, 3)  # input, mean and 6 heads: 2 rows of 4 tiles of 32
+    assert sorted(os.listdir(tmp_path)) == ["frame.png", "notes.png", "sheet.jpg"]  # no temporary left
+
+
 # ---- 3. a truncated frame is refused naming the file, without the codec's own line ----
 
 @pytest.mark.parametrize("kind, why", [
@@ -225,10 +245,14 @@ def test_bench_clis_refuse_bad_numeric_flags_in_one_line(capfd, main, prog, flag
 
 def _damaged(model_dir: Path, to: Path, how: str) -> Path:
     """A copy of the model with its largest orbax data file (a tensorstore OCDBT data file) damaged: bytes
-    flipped or cut in half; or ("manifest") its OCDBT manifest overwritten."""
+    flipped or cut in half; or ("manifest") its OCDBT manifest overwritten; or ("metadata") orbax's
+    _CHECKPOINT_METADATA made not JSON (orbax logged an absl ERROR dumping the file, then read the data)."""
     import shutil
 
     shutil.copytree(model_dir, to)
+    if how == "metadata":
+        (to / "params" / "_CHECKPOINT_METADATA").write_bytes(b"secret contents, not JSON \x00\x01")
+        return to
     if how == "manifest":
         (to / "params" / "state" / "manifest.ocdbt").write_bytes(b"junk" * 10)
         return to
@@ -248,6 +272,7 @@ CORRUPT = [
     ("nav.run", "truncated", lambda m, t: ["--source", str(t / "frames")], "nav.run: error: "),
     ("nav.evaluate", "flipped", lambda m, t: ["--scene", "lane", "--laps", "1"], "evaluate: error: "),
     ("nav.evaluate", "manifest", lambda m, t: ["--scene", "lane", "--laps", "1"], "evaluate: error: "),
+    ("nav.run", "metadata", lambda m, t: ["--source", str(t / "frames")], "nav.run: error: "),
     ("train.evaluate", "flipped", lambda m, t: ["--data", str(DATA), "--resolution", "32", "--json",
                                                 str(t / "eval.json")], "evaluate: error: "),
 ]
@@ -265,6 +290,45 @@ def test_a_damaged_orbax_file_is_one_line_through_process_exit(model_dir, tmp_pa
     assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and lines[0].startswith(f"{prefix}cannot read {model / 'params'}: "), proc.stderr
     assert "Traceback" not in proc.stderr and tree_digest(tmp_path) == before
+    if how == "metadata":
+        assert lines[0].endswith("_CHECKPOINT_METADATA is damaged (not a JSON object)"), lines
+
+
+def _mp4(path: Path, frames: int = 20) -> bytes:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 48))
+    for i in range(frames):
+        writer.write(np.random.default_rng(i).integers(0, 256, (48, 64, 3), np.uint8))
+    writer.release()
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("how", ["truncated", "damaged inside"])
+def test_a_damaged_video_source_prints_nothing_of_ffmpeg(model_dir, tmp_path, how):
+    """ffmpeg logs from C, some lines from its decoding threads after a read returned ("[mov,mp4,... @ 0x55..] moov
+    atom not found", "[mpeg4 @ 0x..] header damaged"), naming no file. A video that does not open is one line
+    naming it; one damaged inside plays, with nothing of ffmpeg's on stderr. In a process of its own: OpenCV
+    reads ffmpeg's log level once per process."""
+    data = bytearray(_mp4(tmp_path / "whole.mp4"))
+    if how == "truncated":  # the index (moov atom) is written last: half a file does not open
+        data = data[: len(data) // 2]
+    else:
+        for i in range(len(data) // 4, len(data) // 2, 7):
+            data[i] ^= 0xFF
+    video = tmp_path / "drive.mp4"
+    video.write_bytes(bytes(data))
+    before = tree_digest(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "nav.run", "--run", str(model_dir), "--source", str(video),
+                           "--commands", str(tmp_path / "commands.jsonl")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert " @ 0x" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    if how == "truncated":
+        assert proc.returncode == 2 and proc.stderr.splitlines() == [
+            f"nav.run: error: cannot open video source {str(video)!r}: not a video OpenCV can read (damaged, or a "
+            "format it has no decoder for)"], proc.stderr
+        assert tree_digest(tmp_path) == before
+    else:
+        assert proc.returncode == 0, proc.stderr
+        assert any(line.startswith("nav.run: ended: end of input") for line in proc.stderr.splitlines()), proc.stderr
 
 
 def test_the_orbax_leftover_filter_drops_tensorstore_task_reports_only():

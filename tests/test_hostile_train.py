@@ -243,6 +243,19 @@ def test_a_damaged_only_checkpoint_falls_back_to_the_previous_phase(data, tmp_pa
     assert damaged in _tree(out).values()
 
 
+def test_a_damaged_checkpoint_metadata_falls_back_without_orbax_printing_it(data, tmp_path, cli, reference):
+    """orbax's _CHECKPOINT_METADATA (it holds the epoch's val mAcc) not JSON: that checkpoint counts as damaged,
+    named in one warning; orbax's absl ERROR, which dumps the file's contents, is not printed."""
+    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+    meta = out / "checkpoints" / "head" / "2" / "_CHECKPOINT_METADATA"
+    assert meta.is_file()
+    meta.write_bytes(b"secret contents, not JSON")
+    proc = cli("--out", out, "--resume")
+    _recovered(proc, (f"{out / 'checkpoints' / 'head' / '2'}", "_CHECKPOINT_METADATA is damaged", "head epoch 1"))
+    assert "secret contents" not in proc.stderr and "absl" not in proc.stderr, proc.stderr[-2000:]
+    _same_as(out, reference)
+
+
 def test_no_intact_checkpoint_is_refused(data, tmp_path, cli):
     out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
     for epoch in _kept(out, "head"):

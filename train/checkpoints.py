@@ -77,8 +77,9 @@ def orbax_quiet():
         logger.removeFilter(hold)
         raise
     logger.removeFilter(hold)
-    for record in held:
-        logger.handle(record)
+    for record in held:  # a damaged _CHECKPOINT_METADATA is reported by load(), naming the checkpoint
+        if not store.is_orbax_metadata_report(record):
+            logger.handle(record)
 
 
 def _rank(metrics):
@@ -138,6 +139,8 @@ class PhaseCheckpoints:
             raise CheckpointError(f"orbax did not save epoch {epoch} in {self.directory}")
 
     def load(self, epoch: int, abstract_state):
+        if problem := store.orbax_metadata_problem(self.directory / str(epoch)):  # its metrics would be lost
+            raise CheckpointError(f"cannot read checkpoint {self.directory / str(epoch)}: {problem}", problem)
         try:
             with orbax_quiet():
                 return self._ckptr.load(epoch, abstract_state)

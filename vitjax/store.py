@@ -159,6 +159,30 @@ def read_record(directory, fmt: Format) -> dict:
     return record
 
 
+ORBAX_METADATA = "_CHECKPOINT_METADATA"  # orbax's JSON bookkeeping beside the data
+
+
+def orbax_metadata_problem(checkpoint_dir) -> str | None:
+    """Why the _CHECKPOINT_METADATA of an orbax checkpoint directory is unusable (None: absent or a JSON object).
+    Checked before orbax reads it: orbax logs an absl ERROR that prints the file's contents, then goes on without
+    it (and a training checkpoint's metrics with it)."""
+    path = Path(checkpoint_dir) / ORBAX_METADATA
+    if not path.is_file():
+        return None
+    try:
+        if isinstance(json.loads(path.read_bytes()), dict):
+            return None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        pass
+    return f"{ORBAX_METADATA} is damaged (not a JSON object)"
+
+
+def is_orbax_metadata_report(record: logging.LogRecord) -> bool:
+    """orbax's absl ERROR for a _CHECKPOINT_METADATA that does not parse (it dumps the file's contents); the
+    readers here report that file in their own line (orbax_metadata_problem)."""
+    return record.getMessage().startswith("Failed to json parse Metadata file")
+
+
 def load_params(directory, fmt: Format, expected: dict):
     """The param tree of `directory` as float32 jax arrays, checked against the flat {name: shape} `expected`."""
     import orbax.checkpoint as ocp
@@ -166,6 +190,8 @@ def load_params(directory, fmt: Format, expected: dict):
     directory = Path(directory)
     if not (directory / "params").is_dir():
         raise CheckpointFormatError(f"{directory} has no params/ checkpoint")
+    if problem := orbax_metadata_problem(directory / "params"):
+        raise CheckpointFormatError(f"cannot read {directory / 'params'}: {problem}")
     quiet_orbax_leftovers()  # a damaged data file: the error below is the only line, also at exit
     try:
         params = ocp.v1.load((directory / "params").absolute())  # orbax wants absolute paths; numpy leaves

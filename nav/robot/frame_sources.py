@@ -17,6 +17,7 @@ A Duckiebot (`--source duckiebot:NAME`) is source and sink too: nav/robot/duckie
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -38,13 +39,23 @@ class SourceLost(RuntimeError):
     """A live source gone for good while driving (a robot unreachable past its reconnect timeout). One line."""
 
 
+FFMPEG_QUIET = "-8"  # AV_LOG_QUIET: OpenCV reads OPENCV_FFMPEG_LOGLEVEL once, when its ffmpeg backend starts
+
+
 class CaptureSource:
-    """An OpenCV VideoCapture (camera index or video file) read on a thread; only the newest frame is kept."""
+    """An OpenCV VideoCapture (camera index or video file) read on a thread; only the newest frame is kept.
+
+    ffmpeg's own log is silenced (OPENCV_FFMPEG_LOGLEVEL, unless the user set it): it prints lines such as
+    "[mov,mp4,m4a,3gp,3g2,mj2 @ 0x55...] moov atom not found" that name no file, some from its decoding threads
+    after a read has returned; a video that does not open is this class's one-line SourceError."""
 
     def __init__(self, target, realtime_file: bool):
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", FFMPEG_QUIET)
         self.cap = cv2.VideoCapture(target)
         if not self.cap.isOpened():
-            raise SourceError(f"cannot open video source {target!r}")
+            what = "a camera that does not open" if isinstance(target, int) else \
+                "not a video OpenCV can read (damaged, or a format it has no decoder for)"
+            raise SourceError(f"cannot open video source {target!r}: {what}")
         fps = self.cap.get(cv2.CAP_PROP_FPS)
         self.period = 1.0 / fps if realtime_file and fps and fps > 0 else 0.0  # files play in real time
         self.finished = False
