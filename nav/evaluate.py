@@ -7,10 +7,15 @@
     python -m nav.evaluate --baseline dt-core --scene lane --laps 5 [--resolution 120]   # dt-core's lane follower
     python -m nav.evaluate --baseline dt-core-agent --scene lane --laps 5 --max-seconds 300   # its sim parameters
     python -m nav.evaluate --baseline privileged --scene lane --laps 5 [--offset 0.07]   # the yardstick
+    python -m nav.evaluate --run runs/sim --scene obstacles --map vitjax_heldout_obstacles --layout random --seed 3
+    python -m nav.evaluate --run runs/sim --scene lane --map vitjax_heldout [--distortion] [--domain-rand]
 
 Scenes: lane -> sim/maps/vitjax_loop.yaml, obstacles -> vitjax_obstacles.yaml, the maps the training frames
 come from; --map picks another (held out: vitjax_heldout, vitjax_heldout_obstacles; the scene still sets the
-rules). A --run model drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2
+rules). --layout random --seed K (obstacles) moves the map's road objects to random places along either lane
+(nav/closedloop/layouts.py: a pure function of map and seed, recorded in the JSON). Held-out conditions:
+--distortion gives the camera the simulator's fisheye distortion (as a real Duckiebot's and AIDO's), --domain-rand
+randomises lighting and textures (gym-duckietown's domain randomisation, fixed per episode). A --run model drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2
 outer laps then the rest inner (5 = the paper's 2 outer + 3 inner), one episode per direction, each started
 on the painted lane centre of the loop's first straight tile (moved along while an obstacle is within 0.6 m
 ahead); --outer/--inner set them directly. A lap is one loop length of progress along the road axis
@@ -40,11 +45,12 @@ import argparse
 import dataclasses
 import math
 import sys
+import tempfile
 
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
-from nav.closedloop import harness, trajectory_plot
+from nav.closedloop import harness, layouts, trajectory_plot
 from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
 from vitjax.atomic_dir import check_output
@@ -89,15 +95,19 @@ def main(argv=None) -> int:
     outer = a.outer if a.outer is not None else (a.laps // 2 if a.inner is None else 0)
     inner = a.inner if a.inner is not None else (a.laps - a.laps // 2 if a.outer is None else 0)
     map_name = _check(p, a, outer, inner)
-    try:
-        driver = _driver(p, a, map_name)
-        result = _drive(a, driver, outer, inner, map_name)
-    except SimError as e:
-        print(f"evaluate: error: {e}", file=sys.stderr)
-        return 1
+    with tempfile.TemporaryDirectory(prefix="vitjax-layout-") as folder:
+        layout = _layout(p, a, map_name)
+        drive_map = str(layouts.write_map(layout, folder)) if layout else map_name
+        try:
+            driver = _driver(p, a, drive_map)
+            result = _drive(a, driver, outer, inner, drive_map)
+        except SimError as e:
+            print(f"evaluate: error: {e}", file=sys.stderr)
+            return 1
     print(harness.table(result, driver.name, driver.resolution))
     image = result.pop("top_down")
-    result.update(model=driver.name, resolution=driver.resolution, sim_resolution=list(a.sim_resolution),
+    result.update(map=map_name, layout=layout, distortion=a.distortion, domain_rand=a.domain_rand,
+                  model=driver.name, resolution=driver.resolution, sim_resolution=list(a.sim_resolution),
                   source=a.run or a.baseline, max_seconds=a.max_seconds, latency_frames=a.latency_frames,
                   delay=a.delay, **driver.extra)
     _write(a, result, image, argv)
@@ -133,6 +143,11 @@ def _parser() -> _Parser:
     p.add_argument("--offset", type=float, default=0.0,
                    help="privileged: drive M m right (+, towards the white line) or left (-) of the lane "
                         "centre")
+    p.add_argument("--layout", choices=["map", "random"], default="map",
+                   help="obstacles: the map's own object places (default), or random ones (--seed)")
+    p.add_argument("--seed", type=int, default=0, help="--layout random: which layout (default 0)")
+    p.add_argument("--distortion", action="store_true", help="the fisheye camera distortion of a real Duckiebot")
+    p.add_argument("--domain-rand", action="store_true", help="randomised lighting and textures")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write the top-down trajectory PNG here")
     return p
@@ -158,6 +173,12 @@ def _check(p, a, outer: int, inner: int) -> str:
         harness.map_path(map_name)
     except ValueError as e:
         p.error(str(e))
+    if a.layout == "random" and a.scene != "obstacles":
+        p.error("--layout random moves the road objects: it needs --scene obstacles")
+    if a.seed != 0 and a.layout != "random":
+        p.error("--seed picks a random layout: it needs --layout random")
+    if not 0 <= a.seed < 2**32:
+        p.error(f"--seed must be 0..{2**32 - 1}, got {a.seed}")
     if a.offset and a.baseline != "privileged":
         p.error("--offset is for --baseline privileged")
     if not (math.isfinite(a.offset) and abs(a.offset) <= 0.2):
@@ -171,6 +192,17 @@ def _check(p, a, outer: int, inner: int) -> str:
     except ValueError as e:
         p.error(str(e))
     return map_name
+
+
+def _layout(p, a, map_name: str) -> dict | None:
+    """--layout random: the layout of (map, --seed) (nav/closedloop/layouts.py); p.error if the map's road
+    objects cannot be placed."""
+    if a.layout != "random":
+        return None
+    try:
+        return layouts.random_layout(map_name, a.seed)
+    except layouts.LayoutError as e:
+        p.error(str(e))
 
 
 def _driver(p, a, map_name: str) -> Driver:
@@ -211,7 +243,8 @@ def _privileged_driver(a, map_name: str) -> Driver:
     """The yardstick needs the obstacles' collision boxes: it opens the simulator first (SimError if it cannot)."""
     from nav.closedloop.privileged import PrivilegedPolicy, observe
 
-    sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1])
+    sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1], domain_rand=a.domain_rand,
+                    distortion=a.distortion)
     track = inf.Track.from_map(harness.map_path(map_name))
     policy = PrivilegedPolicy(track, offset=a.offset, obstacles=sim.objects())
     name = "privileged" + (f" {a.offset:+.2f} m" if a.offset else "")
@@ -223,7 +256,8 @@ def _drive(a, driver: Driver, outer: int, inner: int, map_name: str) -> dict:
     try:
         return harness.evaluate(driver.policy, a.scene, outer, inner, sim_size=a.sim_resolution,
                                 latency_frames=a.latency_frames, delay=a.delay, max_seconds=a.max_seconds,
-                                top_down=bool(a.plot), sim=driver.sim, observe=driver.observe, map_name=map_name)
+                                top_down=bool(a.plot), sim=driver.sim, observe=driver.observe, map_name=map_name,
+                                domain_rand=a.domain_rand, distortion=a.distortion)
     finally:
         if driver.sim is not None:
             driver.sim.close()

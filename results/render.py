@@ -31,6 +31,7 @@ from pathlib import Path
 
 from results import formats
 from results.formats import ResultsError, describe, load, origin, paper_number, rate, sci, span  # noqa: F401
+from nav.closedloop import aido_metrics
 from results.table_i import bench, bench_notes
 
 RESULTS = Path(__file__).resolve().parent
@@ -95,7 +96,8 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
     try:
         model, res = rec["model"], rec["resolution"]
         for r in rec["runs"]:
-            _ = r["direction"], r["minor"], r["major"], r["target"]
+            _ = r["direction"], r["minor"], r["major"], r["target"], r["progress_m"]
+            _ = [(lap["time"], lap["mean_abs_dist"]) for lap in r["laps"]]
         _ = rec["scene"], rec["map"], rec["max_seconds"]
     except (KeyError, TypeError) as e:
         raise ResultsError(f"results/{name} lacks {e} (write it with python -m nav.evaluate --json)") from None
@@ -136,9 +138,12 @@ def closed_loop(results: Path) -> str:
         if scene not in rows:
             continue
         lines += ([""] if lines else []) + [
-            f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses:", "",
-            f"| driver | input | camera | map | outer | inner | total | policy ms / hold | {paper_head} |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses; m/s: mean speed along the "
+            "road, dev cm: mean |distance| from the painted lane centre (AIDO's metrics, "
+            "nav/closedloop/aido_metrics.py):", "",
+            f"| driver | input | camera | map | outer | inner | total | m/s | dev cm | policy ms / hold | "
+            f"{paper_head} |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
         order = lambda r: (r[0], MAP_ORDER.index(r[1]) if r[1] in MAP_ORDER else len(MAP_ORDER), r[1])
         for key, map_name, label, rec in sorted(rows[scene], key=order):
             runs = {r["direction"]: r for r in rec["runs"]}
@@ -150,8 +155,11 @@ def closed_loop(results: Path) -> str:
             total = f"{sum(r['minor'] for r in rec['runs'])} / {sum(r['major'] for r in rec['runs'])}"
             res = "-" if rec["resolution"] is None else rec["resolution"]
             camera = "x".join(map(str, rec.get("sim_resolution") or ())) or "-"
-            lines.append(f"| {label} | {res} | {camera} | {map_name} | {cells[0]} | {cells[1]} | {total} | {timing} | "
-                         f"{theirs(paper, rec['model'], rec['resolution'])} |")
+            aido = aido_metrics.table_metrics(rec)
+            speed = "-" if aido["mean_speed_mps"] is None else f"{aido['mean_speed_mps']:.3f}"
+            dev = "-" if aido["mean_abs_dev_m"] is None else f"{aido['mean_abs_dev_m'] * 100:.1f}"
+            lines.append(f"| {label} | {res} | {camera} | {map_name} | {cells[0]} | {cells[1]} | {total} | {speed} | "
+                         f"{dev} | {timing} | {theirs(paper, rec['model'], rec['resolution'])} |")
     return "\n".join(lines + ["", origin(records)])
 
 

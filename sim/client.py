@@ -62,7 +62,7 @@ class SimClient:
 
     def __init__(self, map_name: str = "vitjax_loop", width: int = 640, height: int = 480,
                  domain_rand: bool = False, seed: int = 0, max_steps: int = 100000,
-                 frame_rate: float = 30.0, timeout: float = 120.0):
+                 frame_rate: float = 30.0, timeout: float = 120.0, distortion: bool = False):
         for key, val in (("width", width), ("height", height)):
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or not 16 <= val <= 2048:
                 raise SimError(f"bad {key} {val!r}: need an int in 16..2048")
@@ -86,7 +86,8 @@ class SimClient:
             self._recv(timeout=60.0)  # "hello": Xvfb and gym_duckietown are up
             self.meta = self._call("open", map=map_name, width=int(width), height=int(height),
                                    domain_rand=bool(domain_rand), seed=int(seed),
-                                   max_steps=int(max_steps), frame_rate=float(frame_rate))[0]["meta"]
+                                   max_steps=int(max_steps), frame_rate=float(frame_rate),
+                                   distortion=bool(distortion))[0]["meta"]
         except BaseException:
             self.close()
             raise
@@ -102,13 +103,17 @@ class SimClient:
         self.last_info = header["info"]
         return arrays["frame"]
 
-    def step(self, v: float, omega: float) -> tuple[np.ndarray, dict]:
-        """One control period (1/frame_rate s) with DuckietownEnv's command [v, omega].
+    def step(self, v: float, omega: float, render: bool = True) -> tuple[np.ndarray | None, dict]:
+        """One control period (1/frame_rate s) with DuckietownEnv's command [v, omega]; render=False skips the
+        camera (frame None): the same physics for a driver that reads only its pose.
 
         Measured on this simulator: ground speed = 0.70 v m/s, yaw rate = 0.44 omega rad/s (after
         the 0.15 s actuator delay). The episode does not stop at info["done"]; call reset()."""
-        header, arrays = self._call("step", v=float(v), omega=float(omega))
-        return arrays["frame"], header["info"]
+        if render:
+            header, arrays = self._call("step", v=float(v), omega=float(omega))
+            return arrays["frame"], header["info"]
+        header, _ = self._call("step", v=float(v), omega=float(omega), render=False)
+        return None, header["info"]
 
     def labels(self) -> np.ndarray:
         """(H, W) uint8 class map of the current view."""

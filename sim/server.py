@@ -8,9 +8,11 @@ packages): the simulator needs numpy 1.23, which cannot live next to JAX.
 It starts its own Xvfb on a free display (-displayfd) and exits when stdin closes, when its parent
 process goes away (polled), or on "close"; Xvfb dies with it (PR_SET_PDEATHSIG).
 Commands ({"cmd": ..., args}; replies carry "frame" (H, W, 3) uint8 RGB and/or "labels" (H, W) uint8):
-    open      map, width, height, domain_rand, seed, max_steps, frame_rate  -> meta (tiles, objects)
+    open      map, width, height, domain_rand, seed, max_steps, frame_rate, distortion (the fisheye camera)
+                                                                           -> meta (tiles, objects)
     reset     seed (int|None), pose {x, z, angle} (optional)               -> frame, info
     step      v, omega: DuckietownEnv's [v, omega] command, one 1/frame_rate s step -> frame, info
+              (render: false -> info only: the physics without the camera render, for pose-reading drivers)
               (measured: ground speed 0.70 v m/s, yaw rate 0.44 omega rad/s, + = left)
     set_pose  x, z (metres), angle (rad)                                   -> frame, info
     sample_pose seed, max_offset (m), max_heading (rad)                    -> frame, info
@@ -46,7 +48,7 @@ class Sim:
     """One DuckietownEnv plus our label renderer and pose helpers."""
 
     def __init__(self, map="vitjax_loop", width=640, height=480, domain_rand=False, seed=0,
-                 max_steps=100000, frame_rate=30.0):
+                 max_steps=100000, frame_rate=30.0, distortion=False):
         import shims
 
         name = map
@@ -67,7 +69,7 @@ class Sim:
 
         self.env = DuckietownEnv(map_name=name, domain_rand=bool(domain_rand), camera_width=width,
                                  camera_height=height, seed=seed, max_steps=int(max_steps),
-                                 frame_rate=float(frame_rate), distortion=False)
+                                 frame_rate=float(frame_rate), distortion=bool(distortion))
         self.labeller = labelpass.LabelRenderer(self.env)
         self.done_code = "in-progress"
         self.top_down_buffers = {}  # (width, height) -> (multi fbo, final fbo, image array)
@@ -172,9 +174,17 @@ class Sim:
             self.done_code = "in-progress"
             return {"info": self.info()}, {"frame": env.render_obs()}
         if cmd == "step":
-            obs, _, _, _ = env.step([float(a["v"]), float(a["omega"])])
+            if a.get("render", True):
+                obs, _, _, _ = env.step([float(a["v"]), float(a["omega"])])
+            else:  # a driver that reads its pose, not the camera: the same physics, no camera render
+                obs = None
+                real_render, env.render_obs = env.render_obs, lambda segment=False: None
+                try:
+                    env.step([float(a["v"]), float(a["omega"])])
+                finally:
+                    env.render_obs = real_render
             self.done_code = env._compute_done_reward().done_code
-            return {"info": self.info()}, {"frame": obs}
+            return {"info": self.info()}, ({"frame": obs} if obs is not None else {})
         if cmd in ("set_pose", "sample_pose"):
             if cmd == "set_pose":
                 self._place(a["x"], a["z"], a["angle"])

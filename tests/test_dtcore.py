@@ -334,7 +334,7 @@ def test_lane_filter_measures_the_robots_offset_in_the_simulator(sim):
     from nav.closedloop import harness as ev
 
     track = ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml")
-    s0 = ev._first_straight(track)
+    s0 = ev.first_straight(track)
     sim.reset(seed=0)
     for off in (-0.05, 0.0, 0.05):
         pol = DtCorePolicy()

@@ -31,6 +31,7 @@ class Oracle:
     """Privileged PD on the simulator's lane pose (fed through evaluate's `observe` hook)."""
 
     name = "oracle"
+    reads_camera = False  # the harness skips the camera render
 
     def __init__(self, kd=10.0, ka=4.0):
         self.kd, self.ka, self.info, self.calls = kd, ka, None, 0
@@ -147,6 +148,8 @@ def test_leaving_the_road_is_a_major_infraction_and_the_robot_is_put_back(sim):
     assert len(majors) >= 2 and run["major"] == len(majors) and run["completed"] == 0
     assert majors[0]["reason"] in ("off-road", "stuck")
     assert turner.resets >= 2 + len(majors)  # episode start, warm-up, then once per recovery
+    assert run["aido"]["survival_s"] == majors[0]["t"] < run["laps"][0]["time"]  # AIDO ends at the first crash
+    assert run["aido"]["lap_time_s"] is None  # no lap completed
     # the recovery pose is on the painted inner lane centre (x = 1.725 tiles going north at the start
     # straight: 0.225 tile left of the axis), not on the simulator's lane curve (x = 1.7)
     x, z, a = majors[0]["recovered_to"]

@@ -111,6 +111,34 @@ def _killed(cli, data, out, step):
     return out
 
 
+@pytest.fixture(scope="module")
+def killed_copy(cli, data, tmp_path_factory):
+    """copy(out, step): a copy at `out` of a run SIGKILLed at --kill-at-step `step`, killed once per step for the
+    module (the cases that damage a killed run's files need its state, not a death of their own; a copy resumes
+    as the original would: test_resume_of_a_copy_never_touches_the_original)."""
+    killed = {}
+
+    def copy(out, step):
+        if step not in killed:
+            killed[step] = _killed(cli, data, tmp_path_factory.mktemp("killed") / "run", step)
+        shutil.copytree(killed[step], out, symlinks=True)
+        return out
+
+    return copy
+
+
+def _refused_in_process(capfd, argv, message):
+    """train.run's main in this process, refused (exit 2, one line naming `message`, fd 2 captured)."""
+    from train import run as train_run
+
+    capfd.readouterr()
+    code = train_run.main([str(a) for a in argv])
+    err = capfd.readouterr().err
+    assert code == 2, err
+    lines = _lines(err)
+    assert len(lines) == 1 and lines[0].startswith("train.run: error: ") and message in lines[0], lines
+
+
 def _kept(run_dir, phase):
     return sorted(int(p.name) for p in (run_dir / "checkpoints" / phase).iterdir() if p.name.isdigit())
 
@@ -195,8 +223,8 @@ def test_resume_right_after_a_sigkill_and_after_mv_continues_the_moved_directory
     assert model["source"]["run"] == str(moved)
 
 
-def test_resume_of_a_copy_never_touches_the_original(data, tmp_path, cli, reference):
-    original = _killed(cli, data, tmp_path / "A", IN_FINETUNE_2)
+def test_resume_of_a_copy_never_touches_the_original(data, tmp_path, cli, killed_copy, reference):
+    original = killed_copy(tmp_path / "A", IN_FINETUNE_2)
     copy = tmp_path / "B"
     subprocess.run(["cp", "-r", str(original), str(copy)], check=True)
     before = _tree(original)
@@ -208,16 +236,16 @@ def test_resume_of_a_copy_never_touches_the_original(data, tmp_path, cli, refere
 # ---- damaged state on --resume ----------------------------------------------------------------------------
 
 
-def test_a_torn_last_metrics_line_is_dropped_with_a_warning(data, tmp_path, cli, reference):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_a_torn_last_metrics_line_is_dropped_with_a_warning(data, tmp_path, cli, killed_copy, reference):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     with open(out / "metrics.jsonl", "a") as f:
         f.write('{"phase": "finetune", "epoch": 1, "train_lo')  # a write cut short: no newline
     _recovered(cli("--out", out, "--resume"), ("metrics.jsonl", "line 3", "dropped"))
     _same_as(out, reference)
 
 
-def test_a_corrupt_metrics_line_is_refused_naming_the_file_and_line(data, tmp_path, cli):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_a_corrupt_metrics_line_is_refused_naming_the_file_and_line(data, tmp_path, cli, killed_copy):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     lines = (out / "metrics.jsonl").read_text().splitlines(keepends=True)
     (out / "metrics.jsonl").write_text(lines[0] + "{not json\n" + "".join(lines[1:]))
     before = _tree(out)
@@ -225,8 +253,8 @@ def test_a_corrupt_metrics_line_is_refused_naming_the_file_and_line(data, tmp_pa
     assert _tree(out) == before
 
 
-def test_a_damaged_latest_checkpoint_falls_back_to_the_best_of_its_phase(data, tmp_path, cli, reference):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_a_damaged_latest_checkpoint_falls_back_to_the_best_of_its_phase(data, tmp_path, cli, killed_copy, reference):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     assert _kept(out, "head") == [1, 2]  # latest 2, best 1 (the first epoch to reach the best mAcc)
     damaged = _damage(out / "checkpoints" / "head" / "2", "truncate")
     _recovered(cli("--out", out, "--resume"), (f"{out / 'checkpoints' / 'head' / '2'}", "head epoch 1"))
@@ -234,8 +262,8 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_best_of_its_phase(data, t
     assert damaged in _tree(out).values()  # set aside, not deleted
 
 
-def test_a_damaged_only_checkpoint_falls_back_to_the_previous_phase(data, tmp_path, cli, reference):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_2)
+def test_a_damaged_only_checkpoint_falls_back_to_the_previous_phase(data, tmp_path, cli, killed_copy, reference):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_2)
     assert _kept(out, "finetune") == [1]
     damaged = _damage(out / "checkpoints" / "finetune" / "1", "garbage")
     _recovered(cli("--out", out, "--resume"), (f"{out / 'checkpoints' / 'finetune' / '1'}", "head epoch 1"))
@@ -243,10 +271,10 @@ def test_a_damaged_only_checkpoint_falls_back_to_the_previous_phase(data, tmp_pa
     assert damaged in _tree(out).values()
 
 
-def test_a_damaged_checkpoint_metadata_falls_back_without_orbax_printing_it(data, tmp_path, cli, reference):
+def test_a_damaged_checkpoint_metadata_falls_back_without_orbax_printing_it(data, tmp_path, cli, killed_copy, reference):
     """orbax's _CHECKPOINT_METADATA (it holds the epoch's val mAcc) not JSON: that checkpoint counts as damaged,
     named in one warning; orbax's absl ERROR, which dumps the file's contents, is not printed."""
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     meta = out / "checkpoints" / "head" / "2" / "_CHECKPOINT_METADATA"
     assert meta.is_file()
     meta.write_bytes(b"secret contents, not JSON")
@@ -256,8 +284,8 @@ def test_a_damaged_checkpoint_metadata_falls_back_without_orbax_printing_it(data
     _same_as(out, reference)
 
 
-def test_no_intact_checkpoint_is_refused(data, tmp_path, cli):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_no_intact_checkpoint_is_refused(data, tmp_path, cli, killed_copy):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     for epoch in _kept(out, "head"):
         _damage(out / "checkpoints" / "head" / str(epoch), "garbage")
     before = _tree(out)
@@ -265,8 +293,8 @@ def test_no_intact_checkpoint_is_refused(data, tmp_path, cli):
     assert _tree(out) == before
 
 
-def test_a_damaged_or_edited_config_is_refused_naming_the_field(data, tmp_path, cli):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_a_damaged_or_edited_config_is_refused_naming_the_field(data, tmp_path, cli, killed_copy, capfd):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     path = out / "config.json"
     text = path.read_text()
     config = json.loads(text)
@@ -285,16 +313,16 @@ def test_a_damaged_or_edited_config_is_refused_naming_the_field(data, tmp_path, 
         "no class names": (json.dumps(config | {"model": {**config["model"], "class_names": None}}),
                            "'model.class_names'"),
     }
-    for name, (edited, message) in edits.items():
+    for name, (edited, message) in edits.items():  # in this process: the refusal comes before any training
         path.write_text(edited)
         before = _tree(out)
-        _refused(cli("--out", out, "--resume"), message)
+        _refused_in_process(capfd, ["--out", out, "--resume"], message)
         assert _tree(out) == before, name
     path.write_text(text)
 
 
-def test_resume_with_a_dataset_of_other_classes_is_refused_naming_both_lists(data, tmp_path, cli):
-    out = _killed(cli, data, tmp_path / "run", IN_FINETUNE_1)
+def test_resume_with_a_dataset_of_other_classes_is_refused_naming_both_lists(data, tmp_path, cli, killed_copy):
+    out = killed_copy(tmp_path / "run", IN_FINETUNE_1)
     other = tmp_path / "other"
     shutil.copytree(data, other)
     names = (data / "class_names.txt").read_text().split()

@@ -158,6 +158,22 @@ def test_reset_step_shapes_and_info():
 
 
 @needs_sim
+def test_a_step_without_the_camera_has_the_same_physics():
+    """render=False (pose-reading drivers) skips only the camera: the same commands from the same pose give the
+    same pose, speed, collision and clock, step by step, and no frame."""
+    commands = [(0.3, 0.0)] * 20 + [(0.4, 2.0)] * 30 + [(0.2, -1.5)] * 30
+    with SimClient(map_name="vitjax_obstacles", width=160, height=120) as sim:
+        infos = {}
+        for render in (True, False):
+            sim.reset(seed=0, pose=(1.3 * T, 3.5 * T, -math.pi / 2))
+            got = [sim.step(v, w, render=render) for v, w in commands]
+            assert all((frame is None) != render for frame, _ in got)
+            infos[render] = [{k: i[k] for k in ("pos", "angle", "speed", "collision", "on_road", "time", "lane")}
+                             for _, i in got]
+    assert infos[False] == infos[True]
+
+
+@needs_sim
 @pytest.mark.parametrize("name, pose", [
     ("outer", (1.3 * T, 3.5 * T, -math.pi / 2)),  # left column, heading south: counter-clockwise
     ("inner", (1.7 * T, 3.5 * T, math.pi / 2)),   # same road, other lane, heading north: clockwise

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from nav.closedloop import aido_metrics
 from nav.closedloop import infractions as inf
 from sim.client import MAPS_DIR, SimClient, SimError
 
@@ -40,8 +41,8 @@ def drive(sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, la
           delay=False, max_seconds=150.0, observe=None):
     """One episode around the loop in `direction` (+1 outer, -1 inner) until `laps` laps or the time limit.
     -> {'direction', 'laps': [{'lap', 'minor', 'major', 'time', 'mean_abs_dist', 'line_seconds' (time with a
-    corner over a line)}], 'completed', 'events' (line excursions carry their 'seconds'),
-    'trajectory', 'policy_s', 'sim_step_s', 'hold_frames'}."""
+    corner over a line), 'distance_tiles', 'mean_speed_mps'}], 'completed', 'events' (line excursions carry
+    their 'seconds'), 'trajectory', 'policy_s', 'sim_step_s', 'hold_frames', 'aido' (aido_metrics.run_metrics)}."""
     episode = Episode(sim, policy, track, direction, laps, scene, frame_rate, latency_frames, delay, max_seconds,
                       observe)
     episode.start()
@@ -59,13 +60,18 @@ class LapTally:
     the on-road frames, and the frames with a corner over a line."""
 
     start_t: float = 0.0
+    start_m: float = 0.0  # progress along the loop when the lap started
     abs_dist: float = 0.0
     n_dist: int = 0
     over_line: int = 0
 
-    def row(self, index, events, t, frame_rate) -> dict:
-        """The lap's row of drive()'s 'laps', ending at time t."""
-        return _lap_row(index, events, t - self.start_t, self.abs_dist, self.n_dist, self.over_line / frame_rate)
+    def row(self, index, events, t, progress_m, frame_rate, tile_size) -> dict:
+        """The lap's row of drive()'s 'laps', ending at time t with progress_m m of progress, and AIDO's distance
+        (tiles) and speed of the lap (nav/closedloop/aido_metrics.py)."""
+        row = _lap_row(index, events, t - self.start_t, self.abs_dist, self.n_dist, self.over_line / frame_rate)
+        metres = max(0.0, progress_m - self.start_m)
+        return dict(row, distance_tiles=round(metres / tile_size, 2),
+                    mean_speed_mps=round(metres / (t - self.start_t), 4) if t > self.start_t else None)
 
 
 class Episode:
@@ -88,11 +94,13 @@ class Episode:
         self.call_s, self.step_s, self.holds = [], [], []  # policy call and simulator step seconds, frames held
         self.steps, self.tally = 0, LapTally()
         self.pending = (0.0, 0.0)  # with delay: the command applied next
+        # a driver that reads its pose (observe), not the camera, says so: the simulator skips the camera render
+        self.reads_camera = getattr(policy, "reads_camera", True)
 
     def start(self) -> None:
         """Reset the simulator, place the robot on the start line, warm the policy up (compilation is not latency)."""
         self.sim.reset(seed=0)
-        start = _clear_start(self.sim, self.track, self.direction, _first_straight(self.track))
+        start = _clear_start(self.sim, self.track, self.direction, first_straight(self.track))
         self.frame, self.info, _ = _place(self.sim, self.track, self.direction, start)
         self.policy.reset()
         self.policy(self.frame)
@@ -124,7 +132,8 @@ class Episode:
         """One simulator frame under `command`, checked. True: stop holding it (a major put the robot back, or
         the last lap is done)."""
         t1 = time.perf_counter()
-        self.frame, self.info = self.sim.step(*command)
+        self.frame, self.info = self.sim.step(*command) if self.reads_camera else \
+            self.sim.step(*command, render=False)
         self.step_s.append(time.perf_counter() - t1)
         self.steps += 1
         t, (x, z) = self.steps / self.frame_rate, self.info["pos"]
@@ -177,8 +186,10 @@ class Episode:
         """Each lap just completed gets its row. An excursion ends at the lap line: still over it, the robot is
         charged again in the new lap (else riding the line for whole laps is charged for the first only)."""
         while len(self.lap_rows) < min(self.progress.laps, self.laps):
-            self.lap_rows.append(self.tally.row(len(self.lap_rows), self.events, t, self.frame_rate))
-            self.tally = LapTally(start_t=t)
+            end_m = (len(self.lap_rows) + 1) * self.track.length  # the lap line, though the robot may be past it
+            self.lap_rows.append(self.tally.row(len(self.lap_rows), self.events, t, end_m, self.frame_rate,
+                                                self.track.tile_size))
+            self.tally = LapTally(start_t=t, start_m=end_m)
             if self.minor.open is not None and len(self.lap_rows) < self.laps:
                 self._last_line()["seconds"] = round(t - self.minor.open, 2)
                 self.minor.end()
@@ -194,15 +205,17 @@ class Episode:
     def finish(self) -> dict:
         """drive()'s result; at the time limit the unfinished lap is reported as such."""
         if len(self.lap_rows) < self.laps and self.steps:
-            row = self.tally.row(len(self.lap_rows), self.events, self.steps / self.frame_rate, self.frame_rate)
+            row = self.tally.row(len(self.lap_rows), self.events, self.steps / self.frame_rate, self.progress.value,
+                                 self.frame_rate, self.track.tile_size)
             self.lap_rows.append(dict(row, unfinished=True))
         rows = self.lap_rows
-        return {"direction": "outer" if self.direction > 0 else "inner", "laps": rows, "target": self.laps,
-                "completed": min(self.progress.laps, self.laps), "progress_m": self.progress.value,
-                "minor": sum(r["minor"] for r in rows), "major": sum(r["major"] for r in rows),
-                "events": self.events, "trajectory": self.trajectory, "steps": self.steps,
-                "policy_s": _median(self.call_s), "sim_step_s": _median(self.step_s),
-                "hold_frames": _median(self.holds)}
+        run = {"direction": "outer" if self.direction > 0 else "inner", "laps": rows, "target": self.laps,
+               "completed": min(self.progress.laps, self.laps), "progress_m": self.progress.value,
+               "minor": sum(r["minor"] for r in rows), "major": sum(r["major"] for r in rows),
+               "events": self.events, "trajectory": self.trajectory, "steps": self.steps,
+               "policy_s": _median(self.call_s), "sim_step_s": _median(self.step_s),
+               "hold_frames": _median(self.holds)}
+        return dict(run, aido=aido_metrics.run_metrics(run, self.track.tile_size))
 
 
 def _median(values):
@@ -242,7 +255,7 @@ def _clear_start(sim, track, direction, s) -> float:
     return s
 
 
-def _first_straight(track) -> float:
+def first_straight(track) -> float:
     """Arclength (m) of the middle of the first straight tile of the loop (the start line)."""
     for (i, j, turn) in track.tiles:
         if turn == "straight":
@@ -259,7 +272,10 @@ def _lap_row(index, events, seconds, abs_dist, n_dist, line_seconds):
 
 
 def map_path(name: str) -> str:
-    """sim/maps/NAME.yaml; ValueError (one line) for a map that is not there."""
+    """sim/maps/NAME.yaml, or NAME itself when it is a map file (a random layout's, nav/closedloop/layouts.py);
+    ValueError (one line) for a map that is not there."""
+    if name.endswith(".yaml") and os.path.isfile(name):
+        return name
     path = os.path.join(MAPS_DIR, name + ".yaml")
     if not os.path.isfile(path):
         known = sorted(f[:-5] for f in os.listdir(MAPS_DIR) if f.endswith(".yaml"))
@@ -269,18 +285,21 @@ def map_path(name: str) -> str:
 
 def evaluate(policy, scene="lane", outer=2, inner=3, sim=None, sim_size=(640, 480), frame_rate=30.0,
              latency_frames=None, delay=False, max_seconds=150.0, observe=None, top_down=False,
-             map_name=None) -> dict:
-    """Drive `outer` outer laps then `inner` inner laps on `map_name` (a map of sim/maps; default: the scene's
-    training map, SCENES); pass `sim` (a SimClient on that map) to reuse one. -> {'scene', 'map', 'runs':
-    [drive() results], 'top_down' (image, if asked), 'loop_length_m'}. The scene decides the rules (obstacles:
-    the yellow line may be crossed, light contact is minor), the map the road and the objects."""
+             map_name=None, domain_rand=False, distortion=False) -> dict:
+    """Drive `outer` outer laps then `inner` inner laps on `map_name` (a map of sim/maps, or a map file such as a
+    random layout's; default: the scene's training map, SCENES); pass `sim` (a SimClient on that map) to reuse
+    one, else one is opened with the simulator's randomised lighting and textures (domain_rand) and fisheye
+    camera (distortion) as asked. -> {'scene', 'map', 'runs': [drive() results], 'top_down' (image, if asked),
+    'loop_length_m'}. The scene decides the rules (obstacles: the yellow line may be crossed, light contact is
+    minor), the map the road and the objects."""
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {sorted(SCENES)}, got {scene!r}")
     map_name = map_name or SCENES[scene]
     track = inf.Track.from_map(map_path(map_name))
     own = sim is None
     if own:
-        sim = SimClient(map_name, width=sim_size[0], height=sim_size[1], frame_rate=frame_rate)
+        sim = SimClient(map_name, width=sim_size[0], height=sim_size[1], frame_rate=frame_rate,
+                        domain_rand=domain_rand, distortion=distortion)
     try:
         runs = [drive(sim, policy, track, d, n, scene, frame_rate, latency_frames, delay, max_seconds, observe)
                 for d, n in ((+1, outer), (-1, inner)) if n > 0]
@@ -295,13 +314,15 @@ def evaluate(policy, scene="lane", outer=2, inner=3, sim=None, sim_size=(640, 48
 def table(result: dict, model: str, resolution) -> str:
     """A Table II / III style summary: one row per direction."""
     lines = [f"{'Model':16s} {'Input':>6s} {'Loop':6s} {'Laps':>5s} {'Minor':>6s} {'Major':>6s} "
-             f"{'s/lap':>6s} {'|dist| m':>8s} {'line s':>6s} {'policy ms':>9s} {'hold':>4s}"]
+             f"{'s/lap':>6s} {'m/s':>5s} {'|dist| m':>8s} {'line s':>6s} {'policy ms':>9s} {'hold':>4s}"]
     for r in result["runs"]:
         done = [x for x in r["laps"] if not x.get("unfinished")]
         secs = sum(x["time"] for x in done) / len(done) if done else float("nan")
         dists = [x["mean_abs_dist"] for x in r["laps"] if x["mean_abs_dist"] is not None]
+        speed = aido_metrics.run_metrics(r, result["tile_size"])["mean_speed_mps"]
         lines.append(f"{model:16s} {(str(resolution) + 'p') if resolution else '-':>6s} {r['direction']:6s} "
                      f"{r['completed']:>2d}/{r['target']:<2d} {r['minor']:>6d} {r['major']:>6d} {secs:>6.1f} "
+                     f"{speed if speed is not None else float('nan'):>5.3f} "
                      f"{(sum(dists) / len(dists) if dists else float('nan')):>8.3f} "
                      f"{sum(x.get('line_seconds', 0) for x in r['laps']):>6.1f} "
                      f"{(r['policy_s'] or 0) * 1e3:>9.1f} {r['hold_frames'] or 0:>4.0f}")

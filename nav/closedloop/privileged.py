@@ -44,6 +44,7 @@ CLEARANCE = 0.05  # m between the robot's collision box and an obstacle's that c
 
 class PrivilegedPolicy:
     name = "privileged"
+    reads_camera = False  # the harness steps the simulator without rendering the camera (sim/client.py step)
 
     def __init__(self, track: inf.Track, offset: float = 0.0, v: float = 0.22, obstacles=(),
                  k_y: float = 60.0, k_h: float = 15.0, lead: float = 0.5, step: float = 0.01):

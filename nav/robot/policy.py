@@ -5,7 +5,9 @@
     policy.reset()                         # new episode: controller state back to 0
 
 Every driver (the robot loop, closed-loop evaluation, the HSV baseline) speaks this interface, so the same
-harness runs any of them. v is m/s, omega rad/s, positive omega turns left (Duckietown).
+harness runs any of them. v is m/s, omega rad/s, positive omega turns left (Duckietown). A driver that reads
+its pose rather than the camera (the harness's privileged yardstick) sets `reads_camera = False`, and the
+closed-loop harness then steps the simulator without rendering frames (it passes None).
 """
 
 from __future__ import annotations
