@@ -121,12 +121,17 @@ def test_privileged_driver_drives_a_clean_lap_each_way(sim, track):
         assert _margins(track, run).min() > 0.02  # no body corner within 2 cm of a line
         assert run["laps"][0]["mean_abs_dist"] < 0.01  # on the painted centre, to a few millimetres
         assert run["hold_frames"] == 1
-        # AIDO's metrics of a clean lap: survived all of it, one loop of tiles at 0.699 * 0.22 m/s, on the centre
+        # AIDO's metrics of a clean lap: survived all of it, one loop of tiles, its speed along the road axis
         aido, (lap,) = run["aido"], run["laps"]
         assert aido["survival_s"] == lap["time"] == aido["lap_time_s"]
         assert aido["distance_tiles"] == pytest.approx(result["loop_length_m"] / T, abs=0.1)
-        assert aido["mean_speed_mps"] == pytest.approx(0.699 * 0.22, rel=0.05) == lap["mean_speed_mps"]
+        assert aido["mean_speed_mps"] == lap["mean_speed_mps"] == \
+            pytest.approx(result["loop_length_m"] / lap["time"], rel=1e-3)
         assert aido["mean_abs_dev_m"] == lap["mean_abs_dist"]
+    # the outer lane is the longer way round the loop's left curves, the inner the shorter: along the axis, the
+    # two directions average the driven speed, 0.699 * 0.22 m/s (sim/server.py)
+    speeds = [run["aido"]["mean_speed_mps"] for run in result["runs"]]
+    assert speeds[0] < speeds[1] and sum(speeds) / 2 == pytest.approx(0.699 * 0.22, rel=0.03)
 
 
 @needs_sim
