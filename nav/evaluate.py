@@ -2,6 +2,7 @@
 
     python -m nav.evaluate --run runs/sim --scene lane --laps 5 --resolution 240 --json eval.json --plot eval.png
     python -m nav.evaluate --run runs/sim --scene obstacles --map vitjax_heldout_obstacles [--compute-dtype float32]
+    python -m nav.evaluate --run runs/sim --scene obstacles --incidents runs/eval/incidents   # why each infraction
     python -m nav.evaluate --baseline hsv --scene lane --laps 5 [--resolution 480] [--sim-resolution 640x480]
                            [--latency-frames N] [--delay] [--max-seconds 150] [--ranges dt-core|sim]
     python -m nav.evaluate --baseline dt-core --scene lane --laps 5 [--resolution 120]   # dt-core's lane follower
@@ -50,10 +51,11 @@ import tempfile
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
-from nav.closedloop import harness, layouts, trajectory_plot
+from cli import run_record
+from nav.closedloop import harness, incidents, layouts, trajectory_plot
 from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
-from vitjax.atomic_dir import check_output
+from vitjax.atomic_dir import atomic_directory, check_output
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
 from vitjax.resolution import resolution_error
 
@@ -148,6 +150,8 @@ def _parser() -> _Parser:
     p.add_argument("--seed", type=int, default=0, help="--layout random: which layout (default 0)")
     p.add_argument("--distortion", action="store_true", help="the fisheye camera distortion of a real Duckiebot")
     p.add_argument("--domain-rand", action="store_true", help="randomised lighting and textures")
+    p.add_argument("--incidents", help="write one PNG strip per infraction and incidents.json (with causes) into "
+                                       "this directory (nav/closedloop/incidents.py)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write the top-down trajectory PNG here")
     return p
@@ -189,6 +193,8 @@ def _check(p, a, outer: int, inner: int) -> str:
         if a.plot:
             check_output(check_writable(a.plot, "--plot"), overwrite=True, owner=trajectory_plot.png_only,
                          inputs=_inputs(a), flag="--plot")
+        if a.incidents:
+            check_output(a.incidents, overwrite=True, owner=incidents.owner, inputs=_inputs(a), flag="--incidents")
     except ValueError as e:
         p.error(str(e))
     return map_name
@@ -256,15 +262,26 @@ def _drive(a, driver: Driver, outer: int, inner: int, map_name: str) -> dict:
     try:
         return harness.evaluate(driver.policy, a.scene, outer, inner, sim_size=a.sim_resolution,
                                 latency_frames=a.latency_frames, delay=a.delay, max_seconds=a.max_seconds,
-                                top_down=bool(a.plot), sim=driver.sim, observe=driver.observe, map_name=map_name,
-                                domain_rand=a.domain_rand, distortion=a.distortion)
+                                top_down=bool(a.plot or a.incidents), sim=driver.sim, observe=driver.observe,
+                                map_name=map_name, domain_rand=a.domain_rand, distortion=a.distortion,
+                                incidents=bool(a.incidents))
     finally:
         if driver.sim is not None:
             driver.sim.close()
 
 
 def _write(a, result: dict, image, argv) -> None:
-    """--plot (the top-down trajectories) and --json (the run record and the result)."""
+    """--incidents (the strips and incidents.json), --plot (the top-down trajectories) and --json (the run record
+    and the result, with the incidents' cause counts)."""
+    found = [i for r in result["runs"] for i in r.pop("incidents", [])]
+    if a.incidents:
+        track = inf.Track.from_map(harness.map_path(result["map"]))  # a layout moves objects, not the road
+        with atomic_directory(a.incidents, overwrite=True, owner=incidents.owner, inputs=_inputs(a),
+                              flag="--incidents") as folder:
+            incidents.write(folder, found, image, result["grid"], result["tile_size"], track,
+                            run_record.record(MODULE, argv))
+        result["incident_causes"] = incidents.cause_counts(found)
+        print(f"wrote {a.incidents}: {len(found)} incidents {result['incident_causes']}")
     if a.plot:
         trajectory_plot.save(a.plot, trajectory_plot.draw(image, result["grid"], result["tile_size"],
                                                           result["runs"]), inputs=_inputs(a))

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from nav.closedloop import aido_metrics
+from nav.closedloop import incidents as incident_log
 from nav.closedloop import infractions as inf
 from sim.client import MAPS_DIR, SimClient, SimError
 
@@ -38,13 +39,14 @@ def _place(sim, track, direction, s):
 
 
 def drive(sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, latency_frames=None,
-          delay=False, max_seconds=150.0, observe=None):
+          delay=False, max_seconds=150.0, observe=None, recorder=None):
     """One episode around the loop in `direction` (+1 outer, -1 inner) until `laps` laps or the time limit.
     -> {'direction', 'laps': [{'lap', 'minor', 'major', 'time', 'mean_abs_dist', 'line_seconds' (time with a
     corner over a line), 'distance_tiles', 'mean_speed_mps'}], 'completed', 'events' (line excursions carry
-    their 'seconds'), 'trajectory', 'policy_s', 'sim_step_s', 'hold_frames', 'aido' (aido_metrics.run_metrics)}."""
+    their 'seconds'), 'trajectory', 'policy_s', 'sim_step_s', 'hold_frames', 'aido' (aido_metrics.run_metrics),
+    and with a `recorder` (nav/closedloop/incidents.py) 'incidents'}."""
     episode = Episode(sim, policy, track, direction, laps, scene, frame_rate, latency_frames, delay, max_seconds,
-                      observe)
+                      observe, recorder)
     episode.start()
     while episode.running:
         command, hold = episode.command()
@@ -83,7 +85,7 @@ class Episode:
     major; finish() closes the unfinished lap and returns drive()'s dict."""
 
     def __init__(self, sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, latency_frames=None,
-                 delay=False, max_seconds=150.0, observe=None):
+                 delay=False, max_seconds=150.0, observe=None, recorder=None):
         self.sim, self.policy, self.track, self.direction, self.laps = sim, policy, track, direction, laps
         self.frame_rate, self.latency_frames, self.delay, self.observe = frame_rate, latency_frames, delay, observe
         self.limit_steps = int(max_seconds * frame_rate * laps)
@@ -96,6 +98,7 @@ class Episode:
         self.pending = (0.0, 0.0)  # with delay: the command applied next
         # a driver that reads its pose (observe), not the camera, says so: the simulator skips the camera render
         self.reads_camera = getattr(policy, "reads_camera", True)
+        self.recorder = recorder  # incidents.Recorder: the window before each infraction, or None
 
     def start(self) -> None:
         """Reset the simulator, place the robot on the start line, warm the policy up (compilation is not latency)."""
@@ -117,15 +120,17 @@ class Episode:
         if self.observe is not None:
             self.observe(self.policy, self.info)
         t0 = time.perf_counter()
-        v, omega, _ = self.policy(self.frame)
+        v, omega, out = self.policy(self.frame)
         self.call_s.append(time.perf_counter() - t0)
         if not (math.isfinite(v) and math.isfinite(omega)):
             v, omega = 0.0, 0.0  # fail-safe, as the robot loop
         hold = self.latency_frames or max(1, round(statistics.median(self.call_s[-20:]) * self.frame_rate))
         self.holds.append(hold)
-        if not self.delay:
-            return (v, omega), hold
-        command, self.pending = self.pending, (v, omega)
+        command = (v, omega)
+        if self.delay:
+            command, self.pending = self.pending, (v, omega)
+        if self.recorder is not None:
+            self.recorder.command(out, command, hold)
         return command, hold
 
     def step(self, command) -> bool:
@@ -138,6 +143,8 @@ class Episode:
         self.steps += 1
         t, (x, z) = self.steps / self.frame_rate, self.info["pos"]
         self.trajectory.append([round(x, 4), round(z, 4), round(self.info["angle"], 4)])
+        if self.recorder is not None:
+            self.recorder.frame(t, self.frame, self.info)
         self._follow_road(x, z)
         self._check_lines(t, x, z)
         reason = self.major.update(t, self.info, self.progress.value)
@@ -177,6 +184,8 @@ class Episode:
                                              self.progress.s + self.direction * AHEAD)
         self.progress.update(self.track.project(*self.info["pos"])[0])
         self._charge("major", reason, t, x, z, recovered_to=list(pose))
+        if self.recorder is not None:
+            self.recorder.placed(t)
         self.trajectory += [None, [*self.info["pos"], self.info["angle"]]]
         self.policy.reset()
         self.major.restart(t, self.progress.value)
@@ -198,6 +207,8 @@ class Episode:
         # the lap an event belongs to (before the start line when reversing: the first)
         lap = min(self.laps - 1, max(0, self.progress.laps))
         self.events.append({"kind": kind, "reason": reason, "t": t, "x": x, "z": z, "lap": lap, **extra})
+        if self.recorder is not None:
+            self.recorder.charged(self.events[-1], "outer" if self.direction > 0 else "inner")
 
     def _last_line(self) -> dict:
         return [e for e in self.events if e["reason"] == "line"][-1]
@@ -215,7 +226,10 @@ class Episode:
                "events": self.events, "trajectory": self.trajectory, "steps": self.steps,
                "policy_s": _median(self.call_s), "sim_step_s": _median(self.step_s),
                "hold_frames": _median(self.holds)}
-        return dict(run, aido=aido_metrics.run_metrics(run, self.track.tile_size))
+        run["aido"] = aido_metrics.run_metrics(run, self.track.tile_size)
+        if self.recorder is not None:
+            run["incidents"] = self.recorder.incidents
+        return run
 
 
 def _median(values):
@@ -285,12 +299,13 @@ def map_path(name: str) -> str:
 
 def evaluate(policy, scene="lane", outer=2, inner=3, sim=None, sim_size=(640, 480), frame_rate=30.0,
              latency_frames=None, delay=False, max_seconds=150.0, observe=None, top_down=False,
-             map_name=None, domain_rand=False, distortion=False) -> dict:
+             map_name=None, domain_rand=False, distortion=False, incidents=False) -> dict:
     """Drive `outer` outer laps then `inner` inner laps on `map_name` (a map of sim/maps, or a map file such as a
     random layout's; default: the scene's training map, SCENES); pass `sim` (a SimClient on that map) to reuse
     one, else one is opened with the simulator's randomised lighting and textures (domain_rand) and fisheye
-    camera (distortion) as asked. -> {'scene', 'map', 'runs': [drive() results], 'top_down' (image, if asked),
-    'loop_length_m'}. The scene decides the rules (obstacles: the yellow line may be crossed, light contact is
+    camera (distortion) as asked; incidents=True records the window before each infraction (each run's
+    'incidents', nav/closedloop/incidents.py). -> {'scene', 'map', 'runs': [drive() results], 'top_down' (image,
+    if asked), 'loop_length_m'}. The scene decides the rules (obstacles: the yellow line may be crossed, light contact is
     minor), the map the road and the objects."""
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {sorted(SCENES)}, got {scene!r}")
@@ -301,7 +316,8 @@ def evaluate(policy, scene="lane", outer=2, inner=3, sim=None, sim_size=(640, 48
         sim = SimClient(map_name, width=sim_size[0], height=sim_size[1], frame_rate=frame_rate,
                         domain_rand=domain_rand, distortion=distortion)
     try:
-        runs = [drive(sim, policy, track, d, n, scene, frame_rate, latency_frames, delay, max_seconds, observe)
+        runs = [drive(sim, policy, track, d, n, scene, frame_rate, latency_frames, delay, max_seconds, observe,
+                      incident_log.Recorder(frame_rate, sim) if incidents else None)
                 for d, n in ((+1, outer), (-1, inner)) if n > 0]
         image = sim.top_down() if top_down else None
     finally:
