@@ -262,14 +262,25 @@ def test_an_unreachable_robot_is_a_one_line_error(model_dir, robot, tmp_path, se
     if serve:
         standin()  # a robot, but not the one asked for
     name = "otherbot" if serve else NAME
+    commands = tmp_path / "commands.jsonl"
+    commands.write_text('{"t": 0.0, "v": 0.0, "omega": 0.0}\n')  # an earlier log: a refused run leaves it be
+    before = _digest(model_dir) | _digest(tmp_path)
     proc = subprocess.run(
         [sys.executable, "-m", "nav.run", "--run", str(model_dir), "--source", f"duckiebot:{name}", "--host",
-         "127.0.0.1", "--port", str(port), "--reconnect-timeout", "1"], cwd=ROOT, capture_output=True, text=True,
-        timeout=60)
+         "127.0.0.1", "--port", str(port), "--reconnect-timeout", "1", "--commands", str(commands)], cwd=ROOT,
+        capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     last = proc.stderr.splitlines()[-1]
     assert last.startswith(f"nav.run: error: no camera frame from the Duckiebot {name} at 127.0.0.1:")
-    assert fragment in last
+    assert fragment in last and "Traceback" not in proc.stderr
+    assert _digest(model_dir) | _digest(tmp_path) == before
+
+
+def _digest(root: Path) -> dict:
+    """{path: sha256} of every file under root."""
+    import hashlib
+
+    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_the_robot_source_needs_a_name(model_dir, capsys):
