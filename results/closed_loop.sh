@@ -6,6 +6,9 @@
 #   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
 #   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv, dtcore (vitjax_loop)
 #   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16 (vitjax_loop)
+#   INCIDENTS=1 bash results/closed_loop.sh ... # also --incidents $PLOTS/incidents/ROW_MAP (the causes column)
+#   bash results/closed_loop.sh layouts ROW     # ROW on random layouts 0-9 of vitjax_heldout_obstacles
+#                                               # (results/closed_loop/layouts/ROW_vitjax_heldout_obstacles_layoutK.json)
 #
 # Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
 # and vitjax_heldout_obstacles. The ViT rows need runs/sim (train.run --preset sim) and runs/cpu (--preset cpu).
@@ -44,11 +47,25 @@ run_row() {  # run_row ROW MAP...
     echo "== $row $map" >&2
     # shellcheck disable=SC2086  # the row's arguments are words
     "$PY" -m nav.evaluate $args --scene "$scene" --map "$map" --laps 5 \
-      --json "results/closed_loop/${row}_${map}.json" --plot "$PLOTS/${row}_${map}.png"
+      --json "results/closed_loop/${row}_${map}.json" --plot "$PLOTS/${row}_${map}.png" \
+      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}"}
+  done
+}
+
+run_layouts() {  # run_layouts ROW: the held-out obstacle map's random layouts 0-9
+  local row=$1 map=vitjax_heldout_obstacles
+  local args; args=$(row_args "$row") || { echo "closed_loop.sh: unknown row '$row'" >&2; exit 2; }
+  mkdir -p "$PLOTS" results/closed_loop/layouts
+  for seed in 0 1 2 3 4 5 6 7 8 9; do
+    echo "== $row $map layout $seed" >&2
+    # shellcheck disable=SC2086
+    "$PY" -m nav.evaluate $args --scene obstacles --map "$map" --layout random --seed "$seed" --laps 5 \
+      --json "results/closed_loop/layouts/${row}_${map}_layout${seed}.json" --plot "$PLOTS/${row}_${map}_layout${seed}.png"
   done
 }
 
 case "${1:-}" in
+  layouts) run_layouts "${2:?usage: bash results/closed_loop.sh layouts ROW}" ;;
   yardstick) for r in privileged privileged_plus007 privileged_minus007; do run_row "$r"; done ;;
   baselines)  # dt-core with its default parameter files on vitjax_loop only: it fails on the grass
     run_row dtcore_agent; run_row hsv; run_row dtcore vitjax_loop ;;

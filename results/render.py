@@ -8,6 +8,7 @@ the README is left as written. Blocks and their sources:
 
     parity       results/parity.json         python -m convert.parity_report --json results/parity.json
     closed-loop  results/closed_loop/*.json  python -m nav.evaluate ... --json results/closed_loop/NAME.json
+    closed-loop-layouts  results/closed_loop/layouts/*.json  bash results/closed_loop.sh layouts ROW
     bench        results/bench*.json, results/quality/  python -m nav.bench ... --json results/bench.json (results/table_i.py)
     bench-notes  the same, results/bf16_agreement.json        python -m train.evaluate ... --compute-dtype bfloat16
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
@@ -140,10 +141,11 @@ def closed_loop(results: Path) -> str:
         lines += ([""] if lines else []) + [
             f"{title} (`--scene {scene}`), minor / major, laps driven in parentheses; m/s: mean speed along the "
             "road, dev cm: mean |distance| from the painted lane centre (AIDO's metrics, "
-            "nav/closedloop/aido_metrics.py):", "",
-            f"| driver | input | camera | map | outer | inner | total | m/s | dev cm | policy ms / hold | "
-            f"{paper_head} |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "nav/closedloop/aido_metrics.py); causes: the infractions' causes perception / control / "
+            "dynamics-latency / harness where the row was run with --incidents (nav/closedloop/incidents.py):", "",
+            f"| driver | input | camera | map | outer | inner | total | m/s | dev cm | causes p / c / l / h | "
+            f"policy ms / hold | {paper_head} |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         order = lambda r: (r[0], MAP_ORDER.index(r[1]) if r[1] in MAP_ORDER else len(MAP_ORDER), r[1])
         for key, map_name, label, rec in sorted(rows[scene], key=order):
             runs = {r["direction"]: r for r in rec["runs"]}
@@ -158,8 +160,42 @@ def closed_loop(results: Path) -> str:
             aido = aido_metrics.table_metrics(rec)
             speed = "-" if aido["mean_speed_mps"] is None else f"{aido['mean_speed_mps']:.3f}"
             dev = "-" if aido["mean_abs_dev_m"] is None else f"{aido['mean_abs_dev_m'] * 100:.1f}"
+            causes = rec.get("incident_causes")
+            # written in incidents.CAUSES order: perception, control, dynamics/latency, harness
+            causes = " / ".join(str(v) for v in causes.values()) if isinstance(causes, dict) else "-"
             lines.append(f"| {label} | {res} | {camera} | {map_name} | {cells[0]} | {cells[1]} | {total} | {speed} | "
-                         f"{dev} | {timing} | {theirs(paper, rec['model'], rec['resolution'])} |")
+                         f"{dev} | {causes} | {timing} | {theirs(paper, rec['model'], rec['resolution'])} |")
+    return "\n".join(lines + ["", origin(records)])
+
+
+def closed_loop_layouts(results: Path) -> str:
+    """Random obstacle layouts (nav.evaluate --layout random --seed K): one row per driver and map, every seed's
+    minor / major, from results/closed_loop/layouts/*.json."""
+    folder = results / "closed_loop" / "layouts"
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise ResultsError(f"{folder} has no results")
+    records = {f"closed_loop/layouts/{p.name}": load(results, f"closed_loop/layouts/{p.name}") for p in files}
+    rows: dict[tuple, list] = {}
+    for name, rec in records.items():
+        key, label = _driver(name, rec)
+        if not isinstance(rec.get("layout"), dict) or "seed" not in rec["layout"]:
+            raise ResultsError(f"results/{name} has no layout (write it with nav.evaluate --layout random --seed K)")
+        rows.setdefault((key, label, rec["map"]), []).append(rec)
+    lines = ["Random layouts (`--layout random --seed K`, obstacles scene, five loops each), minor / major per "
+             "seed:", "", "| driver | map | seeds | minor / major per seed | total | m/s | dev cm |",
+             "|---|---|---|---|---|---|---|"]
+    for (_, label, map_name), recs in sorted(rows.items(), key=lambda r: (r[0][0], r[0][2])):
+        recs = sorted(recs, key=lambda r: r["layout"]["seed"])
+        cells = [f"{r['layout']['seed']}: {sum(x['minor'] for x in r['runs'])} / {sum(x['major'] for x in r['runs'])}"
+                 for r in recs]
+        minor = sum(x["minor"] for r in recs for x in r["runs"])
+        major = sum(x["major"] for r in recs for x in r["runs"])
+        merged = aido_metrics.table_metrics({"runs": [x for r in recs for x in r["runs"]]})
+        speed = "-" if merged["mean_speed_mps"] is None else f"{merged['mean_speed_mps']:.3f}"
+        dev = "-" if merged["mean_abs_dev_m"] is None else f"{merged['mean_abs_dev_m'] * 100:.1f}"
+        lines.append(f"| {label} | {map_name} | {len(recs)} | {', '.join(cells)} | {minor} / {major} | {speed} | "
+                     f"{dev} |")
     return "\n".join(lines + ["", origin(records)])
 
 
@@ -325,7 +361,7 @@ def profile(results: Path) -> str:
     return "\n".join(lines + ["", origin({"profile_step.json": rec})])
 
 
-BLOCKS = {"parity": parity, "closed-loop": closed_loop, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
+BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile}
 
 

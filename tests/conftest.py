@@ -19,6 +19,19 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# The slowest test files (by CI's --durations) run first: xdist's --dist loadfile hands out whole files in
+# collection order, and a long file started last would keep one worker busy while the other has nothing left.
+SLOW_FIRST = ("test_harness", "test_hostile_train", "test_privileged", "test_pretrain", "test_vit",
+              "test_segmenter_cnn", "test_bench_peers", "test_dino_step", "test_notebook", "test_train_steps",
+              "test_duckiebot", "test_bench", "test_sim_bridge", "test_incidents", "test_hostile_pretrain",
+              "test_resnet", "test_layouts")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).stem, len(rank)))  # stable: in-file order kept
+
+
 # Measured max-abs differences, printed at the end of the run (the numbers our notes report).
 PARITY: dict[str, float] = {}
 

@@ -366,7 +366,7 @@ def test_cpu_preset_cnn_trains_evaluates_and_drives_a_lap(cnn_run, tmp_path):
     assert results["64"]["patches"] == 15 * 64 and results["128"]["patches"] == 15 * 256  # the 15 test frames
     out_json = tmp_path / "cnn.json"
     r = run_cli("--run", str(cnn_run), "--scene", "lane", "--outer", "1", "--resolution", "64",
-                "--sim-resolution", "160x120", "--max-seconds", "90", "--latency-frames", "1",
+                "--sim-resolution", "160x120", "--max-seconds", "90", "--latency-frames", "2",
                 "--json", str(out_json), timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out_json.read_text())
