@@ -79,6 +79,21 @@ def test_owner_accepts_an_earlier_report_only(tmp_path):
     assert incidents.owner(tmp_path / "foreign") == "is not an incidents directory (no incidents.json of one)"
 
 
+def test_a_strip_near_the_map_edge_has_the_same_shape():
+    """The close-up of an event at the map's corner is cut short by the render's edge: padded, not a crash."""
+    frame = np.full((120, 160, 3), 90, np.uint8)
+    moments = [incidents.Moment(10.0 - k / 30, frame, None, None, (None, None), (0.22, 0.0), 1, (0.05, 0.05, 0.0))
+               for k in range(60)][::-1]
+    top_down = np.full((600, 800, 3), 60, np.uint8)
+    shapes = set()
+    for x, z in ((0.05, 0.05), (2.0, 2.0), (4.0, 0.1)):
+        event = dict(COLLISION, x=x, z=z)
+        image = incidents.strip({"moments": moments, "event": event, "direction": "outer", "cause": "control",
+                                 "detail": "-"}, top_down, (7, 7), 0.585, None)
+        shapes.add(image.shape)
+    assert shapes == {(18 + 2 * 120 + 120, 6 * 160 + 2 * 120 + 120, 3)}
+
+
 class LaneOnly(PrivilegedPolicy):
     """The yardstick told of no obstacle (it drives into whatever is in its lane), with a class map of
     background only: what a segmenter that misses the duck would give."""

@@ -173,6 +173,14 @@ def _signals(moments: list[Moment], width: int, t_event: float, height: int = 12
     return _label(img, ["omega (white, +-8), left / right energy (blue / orange)"])
 
 
+def _fit(img: np.ndarray, side: int) -> np.ndarray:
+    """img cropped or padded (black) to (side, side, 3)."""
+    out = np.zeros((side, side, 3), np.uint8)
+    h, w = min(side, img.shape[0]), min(side, img.shape[1])
+    out[:h, :w] = img[:h, :w]
+    return out
+
+
 def strip(incident: dict, top_down, grid, tile_size: float, track) -> np.ndarray:
     """The incident's PNG strip, RGB."""
     moments, event = incident["moments"], incident["event"]
@@ -184,6 +192,7 @@ def strip(incident: dict, top_down, grid, tile_size: float, track) -> np.ndarray
         zoom = trajectory_plot.close_up(top_down, grid, tile_size, (event["x"], event["z"]), 0.5, track=track,
                                         lines={"path": (path, (255, 255, 255))},
                                         poses=[(*moments[-1].pose, trajectory_plot.FOOTPRINT)], out_px=side)
+        zoom = _fit(zoom, side)  # near the map's edge the close-up is cut short on one side
     else:
         zoom = np.zeros((side, side, 3), np.uint8)
     title = f"{event['kind']} {event['reason']} at t {event['t']:.2f} s ({incident['direction']}): " \
