@@ -79,6 +79,19 @@ def test_owner_accepts_an_earlier_report_only(tmp_path):
     assert incidents.owner(tmp_path / "foreign") == "is not an incidents directory (no incidents.json of one)"
 
 
+def test_an_excursion_that_ends_in_a_major_is_no_incident():
+    """The harness cancels a line excursion's minor when it ends in a major (one infraction, the major): so does
+    the report."""
+    recorder = incidents.Recorder(30.0)
+    recorder.frame(9.9, None, {"pos": [0.0, 0.0], "angle": 0.0})
+    line = {"kind": "minor", "reason": "line", "t": 9.9, "x": 0.0, "z": 0.0}
+    recorder.charged(line, "outer")
+    assert [i["event"] for i in recorder.incidents] == [line]
+    line["cancelled"] = True  # what harness.Episode.recover does
+    recorder.charged(dict(COLLISION), "outer")
+    assert [i["event"]["reason"] for i in recorder.incidents] == ["collision"]
+
+
 def test_a_strip_near_the_map_edge_has_the_same_shape():
     """The close-up of an event at the map's corner is cut short by the render's edge: padded, not a crash."""
     frame = np.full((120, 160, 3), 90, np.uint8)
@@ -150,7 +163,9 @@ def test_nav_evaluate_writes_the_incidents_and_their_causes(tmp_path):
     assert doc["format"] == incidents.FORMAT and doc["command"].startswith("python -m nav.evaluate")
     assert len(doc["incidents"]) >= 1 and all(i["event"]["kind"] == "minor" for i in doc["incidents"])
     assert sorted(p.name for p in out.iterdir()) == sorted(["incidents.json"] + [i["png"] for i in doc["incidents"]])
-    assert json.loads(results.read_text())["incident_causes"] == doc["causes"]
+    result = json.loads(results.read_text())
+    assert result["incident_causes"] == doc["causes"]
+    assert len(doc["incidents"]) == sum(r["minor"] + r["major"] for r in result["runs"])  # one per charged one
     foreign = tmp_path / "photos"
     foreign.mkdir()
     (foreign / "cat.png").write_bytes(b"mine")

@@ -62,7 +62,7 @@ class Recorder:
 
     def __init__(self, frame_rate: float, sim=None):
         self.ring = collections.deque(maxlen=max(1, int(round(WINDOW_S * frame_rate))))
-        self.sim, self.incidents, self.placed_t = sim, [], 0.0
+        self.sim, self._kept, self.placed_t = sim, [], 0.0
         self._out, self._command, self._hold = {}, (0.0, 0.0), 1
 
     def command(self, out: dict, command, hold: int) -> None:
@@ -84,11 +84,17 @@ class Recorder:
                                 (*info["pos"], info["angle"])))
 
     def charged(self, event: dict, direction: str) -> None:
-        """An infraction was charged: keep the window before it, with its cause."""
+        """An infraction was charged: keep the window before it, with its cause. `event` is the harness's own
+        dict: a line excursion that ends in a major is marked cancelled there later, and is then no incident."""
         moments = list(self.ring)
         cause, detail = classify(event, moments, self.placed_t)
-        self.incidents.append({"event": dict(event), "direction": direction, "cause": cause, "detail": detail,
-                               "moments": moments})
+        self._kept.append({"event": event, "direction": direction, "cause": cause, "detail": detail,
+                           "moments": moments})
+
+    @property
+    def incidents(self) -> list[dict]:
+        """The incidents of the infractions still charged (not cancelled)."""
+        return [i for i in self._kept if not i["event"].get("cancelled")]
 
 
 def _relevant(reason: str) -> tuple:
@@ -203,7 +209,7 @@ def strip(incident: dict, top_down, grid, tile_size: float, track) -> np.ndarray
 
 def summary(incident: dict, png: str | None) -> dict:
     """The JSON of one incident (no arrays)."""
-    return {"event": incident["event"], "direction": incident["direction"], "cause": incident["cause"],
+    return {"event": dict(incident["event"]), "direction": incident["direction"], "cause": incident["cause"],
             "detail": incident["detail"], "png": png}
 
 
