@@ -16,9 +16,9 @@ come from; --map picks another (held out: vitjax_heldout, vitjax_heldout_obstacl
 rules). --layout random --seed K (obstacles) moves the map's road objects to random places along either lane
 (nav/closedloop/layouts.py: a pure function of map and seed, recorded in the JSON). Held-out conditions:
 --distortion gives the camera the simulator's fisheye distortion (as a real Duckiebot's and AIDO's), --domain-rand
-randomises lighting and textures (gym-duckietown's domain randomisation, fixed per episode). A --run model drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2
-outer laps then the rest inner (5 = the paper's 2 outer + 3 inner), one episode per direction, each started
-on the painted lane centre of the loop's first straight tile (moved along while an obstacle is within 0.6 m
+randomises lighting and textures (gym-duckietown's domain randomisation, fixed per episode). A --run model
+drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2 outer laps then the rest inner
+(5 = the paper's 2 outer + 3 inner), one episode per direction, each started on the painted lane centre of the loop's first straight tile (moved along while an obstacle is within 0.6 m
 ahead); --outer/--inner set them directly. A lap is one loop length of progress along the road axis
 (nav/closedloop/infractions.py: Track, Progress).
 
@@ -48,10 +48,9 @@ import math
 import sys
 import tempfile
 
-from cli import results_json
+from cli import results_json, run_record
 from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
-from cli import run_record
 from nav.closedloop import harness, incidents, layouts, trajectory_plot
 from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError

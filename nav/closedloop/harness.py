@@ -305,8 +305,8 @@ def evaluate(policy, scene="lane", outer=2, inner=3, sim=None, sim_size=(640, 48
     one, else one is opened with the simulator's randomised lighting and textures (domain_rand) and fisheye
     camera (distortion) as asked; incidents=True records the window before each infraction (each run's
     'incidents', nav/closedloop/incidents.py). -> {'scene', 'map', 'runs': [drive() results], 'top_down' (image,
-    if asked), 'loop_length_m'}. The scene decides the rules (obstacles: the yellow line may be crossed, light contact is
-    minor), the map the road and the objects."""
+    if asked), 'loop_length_m'}. The scene decides the rules (obstacles: the yellow line may be crossed, light
+    contact is minor), the map the road and the objects."""
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {sorted(SCENES)}, got {scene!r}")
     map_name = map_name or SCENES[scene]
