@@ -19,8 +19,9 @@ rules). --layout random --seed K (obstacles) moves the map's road objects to ran
 randomises lighting and textures (gym-duckietown's domain randomisation, fixed per episode). A --run model
 drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2 outer laps then the rest inner
 (5 = the paper's 2 outer + 3 inner), one episode per direction, each started on the painted lane centre of
-the loop's first straight tile (moved along while an obstacle is within 0.6 m ahead); --outer/--inner set them directly. A lap is one loop length of progress along the road axis
-(nav/closedloop/infractions.py: Track, Progress).
+the loop's first straight tile (moved along while an obstacle is within 0.6 m ahead); --outer/--inner set
+them directly. A lap is one loop length of progress along the road axis (nav/closedloop/infractions.py: Track,
+Progress).
 
 Infractions (nav/closedloop/infractions.py): minor = a footprint corner passes the middle of the white or yellow
 line, once per excursion, an excursion ending at the lap line at the latest (obstacles: yellow allowed,
