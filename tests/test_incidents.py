@@ -55,7 +55,8 @@ def test_causes_on_known_windows():
     cause, detail = incidents.classify(COLLISION, _window(*seen, omega=0.3), 0.0)
     assert (cause, detail) == ("control", "seen, steered too late or too little (max |omega| 0.30)")
     # no class map (privileged, HSV, dt-core): never judged on perception
-    assert incidents.classify(COLLISION, _window(), 0.0)[0] == "control"
+    assert incidents.classify(COLLISION, _window(), 0.0) == ("control", "no class map to judge perception by; "
+                                                              "max |omega| 1.00")
     # a line excursion is judged on the lines, not on the duck
     line = dict(COLLISION, kind="minor", reason="line")
     lines = np.zeros((15, 20), np.uint8)

@@ -123,6 +123,8 @@ def classify(event: dict, moments: list[Moment], placed_t: float) -> tuple[str, 
     if relevant == OBSTACLES and judged and len(balanced) >= len(judged) / 2:
         return "control", f"steering cancelled: left and right energies within 15 % in {len(balanced)} frames"
     omegas = [abs(m.command[1]) for m in judged] or [0.0]
+    if not seen:  # no class map: what it saw is not known
+        return "control", f"no class map to judge perception by; max |omega| {max(omegas):.2f}"
     return "control", f"seen, steered too late or too little (max |omega| {max(omegas):.2f})"
 
 
