@@ -8,6 +8,8 @@
     python -m nav.evaluate --baseline dt-core --scene lane --laps 5 [--resolution 120]   # dt-core's lane follower
     python -m nav.evaluate --baseline dt-core-agent --scene lane --laps 5 --max-seconds 300   # its sim parameters
     python -m nav.evaluate --baseline privileged --scene lane --laps 5 [--offset 0.07]   # the yardstick
+    python -m nav.evaluate --run runs/sim --scene obstacles --controller ground   # our own controller form
+    python -m nav.evaluate --baseline labels --scene obstacles --controller ground   # perfect perception
     python -m nav.evaluate --run runs/sim --scene obstacles --map vitjax_heldout_obstacles --layout random --seed 3
     python -m nav.evaluate --run runs/sim --scene lane --map vitjax_heldout [--distortion] [--domain-rand]
 
@@ -32,6 +34,11 @@ the policy, and counts it. "Lane centre" is everywhere the middle between the pa
 lines (Track.lane_pose), never the simulator's lane curve; |dist| is the distance from it.
 --baseline privileged (nav/closedloop/privileged.py) knows its true pose and follows that centre (--offset M: M m to
 the right, + towards the white line): a calibrated harness charges it nothing, and charges it offset.
+--controller picks the controller form of a --run model or of --baseline labels (the simulator's own labels as
+the class map, nav/closedloop/label_driver.py: the controller's ceiling, apart from perception): proportional
+(the authors' deployed agent, default), integrating (the paper's equation) or ground (vitjax/ground_control.py);
+the JSON records the form and every parameter. --speed V sets the commanded forward speed of any driver (our
+controllers' v, dt-core's v_bar), so that two drivers can be compared at the same speed.
 
 Latency: each command is held for k = max(1, round(t * frame_rate)) simulator frames, t = the median of the
 policy's last 20 measured call times (the first call, with compilation, is a warm-up and not counted), so
@@ -55,6 +62,7 @@ from cli.output_path import check_writable
 from nav.closedloop import harness, incidents, layouts, trajectory_plot
 from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
+from vitjax import controller
 from vitjax.atomic_dir import atomic_directory, check_output
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
 from vitjax.resolution import resolution_error
@@ -111,7 +119,7 @@ def main(argv=None) -> int:
     result.update(map=map_name, layout=layout, distortion=a.distortion, domain_rand=a.domain_rand,
                   model=driver.name, resolution=driver.resolution, sim_resolution=list(a.sim_resolution),
                   source=a.run or a.baseline, max_seconds=a.max_seconds, latency_frames=a.latency_frames,
-                  delay=a.delay, **driver.extra)
+                  delay=a.delay, speed=a.speed, **driver.extra)
     _write(a, result, image, argv)
     return 0
 
@@ -120,11 +128,16 @@ def _parser() -> _Parser:
     p = _Parser(prog="python -m nav.evaluate", description=__doc__.split("\n")[0])
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", help="train.run directory with the model to drive (vitjax.load)")
-    who.add_argument("--baseline", choices=["hsv", "dt-core", "dt-core-agent", "privileged"],
+    who.add_argument("--baseline", choices=["hsv", "dt-core", "dt-core-agent", "privileged", "labels"],
                      help="hsv: HSV lines + our controller; dt-core: Duckietown's lane follower (nav/closedloop/dtcore/), "
                           "dt-core-agent: the same with dt-core's simulator-specific agent.yaml parameters; "
                           "privileged: the true pose on the painted lane centre (nav/closedloop/privileged.py), the "
-                          "harness's yardstick")
+                          "harness's yardstick; labels: the simulator's labels as the class map, driving --controller")
+    p.add_argument("--speed", type=float,
+                   help="commanded forward speed v (DuckietownEnv / dt-core units, m/s): our controllers' v "
+                        "(default 0.22), dt-core's v_bar (default 0.19, agent.yaml 0.1), the privileged driver's")
+    p.add_argument("--controller", choices=controller.FORMS, default="proportional",
+                   help="--run / --baseline labels: the controller form (default proportional, the authors' agent)")
     p.add_argument("--scene", choices=sorted(harness.SCENES), default="lane")
     p.add_argument("--map", help="a map of sim/maps (default: the scene's training map; held out: "
                                  + ", ".join(f"{k} {v}" for k, v in harness.HELD_OUT.items()) + ")")
@@ -183,6 +196,10 @@ def _check(p, a, outer: int, inner: int) -> str:
         p.error("--seed picks a random layout: it needs --layout random")
     if not 0 <= a.seed < 2**32:
         p.error(f"--seed must be 0..{2**32 - 1}, got {a.seed}")
+    if a.speed is not None and not (math.isfinite(a.speed) and 0 < a.speed <= 1):
+        p.error(f"--speed must be within (0, 1] m/s, got {a.speed}")
+    if a.controller != "proportional" and not (a.run or a.baseline == "labels"):
+        p.error("--controller is for --run and --baseline labels")
     if a.offset and a.baseline != "privileged":
         p.error("--offset is for --baseline privileged")
     if not (math.isfinite(a.offset) and abs(a.offset) <= 0.2):
@@ -216,16 +233,28 @@ def _driver(p, a, map_name: str) -> Driver:
         return _model_driver(p, a)
     if a.baseline == "privileged":
         return _privileged_driver(a, map_name)
+    if a.baseline == "labels":
+        return _label_driver(a, map_name)
     if a.baseline in ("dt-core", "dt-core-agent"):
         from nav.closedloop.dtcore import DtCorePolicy
 
+        from nav.closedloop.dtcore.policy import PARAMS
+
         res = a.resolution or 120
-        policy = DtCorePolicy(img_height=res, params="agent" if a.baseline == "dt-core-agent" else "default")
-        return Driver(policy, a.baseline, res)
+        params = "agent" if a.baseline == "dt-core-agent" else "default"
+        lane = PARAMS[params][1] if a.speed is None else dataclasses.replace(PARAMS[params][1], v_bar=a.speed)
+        return Driver(DtCorePolicy(img_height=res, params=params, controller=lane), a.baseline, res,
+                      extra={"v_bar": lane.v_bar})
     from nav.closedloop.hsv_baseline import HsvPolicy
 
     res = a.resolution or 480
-    return Driver(HsvPolicy(task=a.scene, resolution=res, ranges=a.ranges), f"hsv ({a.ranges})", res)
+    policy = HsvPolicy(task=a.scene, resolution=res, ranges=a.ranges, **_speed(a))
+    return Driver(policy, f"hsv ({a.ranges})", res)
+
+
+def _speed(a) -> dict:
+    """--speed as our controllers' ControllerConfig argument (none: its default v)."""
+    return {} if a.speed is None else {"v": a.speed}
 
 
 def _model_driver(p, a) -> Driver:
@@ -240,9 +269,23 @@ def _model_driver(p, a) -> Driver:
     except (CheckpointFormatError, OSError) as e:
         p.error(str(e))
     dtype = driving_dtype(a.compute_dtype)
-    policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype)
+    policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype, form=a.controller,
+                        **_speed(a))
     return Driver(policy, backbones.name(model.config.backbone), a.resolution or model.resolution,
-                  extra={"compute_dtype": dtype or "float32"})
+                  extra={"compute_dtype": dtype or "float32",
+                         "controller": dataclasses.asdict(policy.pilot.config.controller)})
+
+
+def _label_driver(a, map_name: str) -> Driver:
+    """Perfect perception: the labels of the simulator the harness drives (opened here; SimError if it cannot)."""
+    from nav.closedloop.label_driver import LabelPolicy
+
+    sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1], domain_rand=a.domain_rand,
+                    distortion=a.distortion)
+    res = a.resolution or 240
+    config = controller.ControllerConfig(task=a.scene, form=a.controller, **_speed(a))
+    return Driver(LabelPolicy(sim, config, res), f"labels ({a.controller})", res, sim=sim,
+                  extra={"controller": dataclasses.asdict(config)})
 
 
 def _privileged_driver(a, map_name: str) -> Driver:
@@ -252,7 +295,7 @@ def _privileged_driver(a, map_name: str) -> Driver:
     sim = SimClient(map_name, width=a.sim_resolution[0], height=a.sim_resolution[1], domain_rand=a.domain_rand,
                     distortion=a.distortion)
     track = inf.Track.from_map(harness.map_path(map_name))
-    policy = PrivilegedPolicy(track, offset=a.offset, obstacles=sim.objects())
+    policy = PrivilegedPolicy(track, offset=a.offset, obstacles=sim.objects(), **_speed(a))
     name = "privileged" + (f" {a.offset:+.2f} m" if a.offset else "")
     return Driver(policy, name, None, sim=sim, observe=observe, extra={"offset_m": a.offset})
 

@@ -10,7 +10,9 @@ Two forms share the masks:
 - "integrating", the paper's equation: phi[t+1] = phi[t] - gamma * sum(P * M[t]) with P = -1 on the left
   half and +1 on the right, M the weighted mask (per patch). The paper's phi is clockwise-positive (lines
   on the right make it decrease), so omega = clip(-phi, -omega_max, omega_max).
-Both: only rows from `roi_start` (5/8) of the image height down count (measured in display pixels, so
+A third form, "ground" (vitjax/ground_control.py), is this project's own: the class map projected onto the floor,
+a lane model, pure pursuit, a speed law for obstacles and passing in the other lane; its phi is a state vector.
+The authors' two: only rows from `roi_start` (5/8) of the image height down count (measured in display pixels, so
 a patch straddling the boundary counts in part); v is fixed, and 0 when more than
 `hand_stop_pixels` display pixels are `hand` (a hand in front of the camera stops the robot).
 
@@ -25,6 +27,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from vitjax import ground_control
 from vitjax.classes import CLASS_ID, CLASS_NAMES
 
 TASK_WEIGHTS = {
@@ -35,6 +38,8 @@ TASK_WEIGHTS = {
 # seen across the centre, not something to steer away from).
 LANE_LEFT_ONLY = ("yellow-lane",)
 LANE_RIGHT_ONLY = ("white-lane",)
+FORMS = ("proportional", "integrating", "ground")
+DEFAULT_ASPECT = 4 / 3  # the Duckiebot's and the simulator's camera frames (640x480, 320x240)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,12 +56,13 @@ class ControllerConfig:
     steer_max: float = 300.0
     gamma: float = 0.05  # integrating form: rad/s per weighted patch and frame
     hand_stop_pixels: int = 10_000
+    ground: ground_control.GroundParams = ground_control.GroundParams()  # form "ground" only
 
     def __post_init__(self):
         if self.task not in TASK_WEIGHTS:
             raise ValueError(f"task must be one of {sorted(TASK_WEIGHTS)}, got {self.task!r}")
-        if self.form not in ("proportional", "integrating"):
-            raise ValueError(f"form must be 'proportional' or 'integrating', got {self.form!r}")
+        if self.form not in FORMS:
+            raise ValueError(f"form must be one of {', '.join(map(repr, FORMS))}, got {self.form!r}")
 
     def class_weights(self, half: str) -> tuple[float, ...]:
         """Weight per class id on the 'left' or 'right' half."""
@@ -101,15 +107,31 @@ def navigation_masks(class_map, config: ControllerConfig):
     return wl * rows * left_cols, wr * rows * right_cols
 
 
-def steer(class_map, phi, config: ControllerConfig):
-    """(phi_next, out) for one frame. class_map (gh, gw) int; phi scalar float32 (used by the integrating
-    form, passed through by the proportional one). out: left, right masks, left_energy, right_energy
-    (non-negative sums in display-pixel units for the proportional form, patch units for the integrating
-    one), steer, v, omega, hand_pixels."""
+def initial_state(config: ControllerConfig | None = None):
+    """The controller state of a new episode: phi () float32 = 0 for the authors' forms (the integrating form's
+    steering state), the ground form's (STATE,) vector for "ground"."""
+    if config is not None and config.form == "ground":
+        return ground_control.initial_state(config.ground)
+    return jnp.zeros((), jnp.float32)
+
+
+def steer(class_map, phi, config: ControllerConfig, aspect: float = DEFAULT_ASPECT):
+    """(phi_next, out) for one frame. class_map (gh, gw) int; phi as `initial_state(config)` (used by the
+    integrating and ground forms, passed through by the proportional one); aspect: the camera frame's width /
+    height (the ground form projects through it). out: left, right masks, left_energy, right_energy
+    (non-negative sums in display-pixel units for the proportional form, patch units for the others), steer,
+    v, omega, hand_pixels; the ground form adds lane_model, obstacle_ahead_m, obstacle_other_m, passing."""
     gh, gw = class_map.shape[-2:]
-    left, right = navigation_masks(class_map, config)
     pixels_per_cell = (config.display / gh) * (config.display / gw)
     hand_pixels = jnp.sum(class_map == CLASS_ID["hand"]) * pixels_per_cell
+    hand = hand_pixels > config.hand_stop_pixels
+    if config.form == "ground":
+        phi_next, out = ground_control.step(class_map, phi, config.ground, config.v, config.omega_max, aspect)
+        out["v"] = jnp.where(hand, 0.0, out["v"]).astype(jnp.float32)
+        out["omega"] = jnp.where(hand, 0.0, out["omega"]).astype(jnp.float32)
+        out["hand_pixels"] = hand_pixels
+        return phi_next.at[4].set(out["v"]).at[5].set(out["omega"]), out
+    left, right = navigation_masks(class_map, config)
     if config.form == "proportional":
         left_e = jnp.sum(left) * pixels_per_cell * config.cell_weight
         right_e = jnp.sum(right) * pixels_per_cell * config.cell_weight
@@ -123,7 +145,7 @@ def steer(class_map, phi, config: ControllerConfig):
         s = right_e - left_e  # sum(P * M)
         phi_next = jnp.asarray(phi, jnp.float32) - config.gamma * s
         omega = jnp.clip(-phi_next, -config.omega_max, config.omega_max)
-    v = jnp.where(hand_pixels > config.hand_stop_pixels, 0.0, config.v)
+    v = jnp.where(hand, 0.0, config.v)
     out = {
         "left": left,
         "right": right,

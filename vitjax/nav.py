@@ -3,7 +3,7 @@
     import vitjax
     from vitjax import nav
     pilot = nav.pilot(vitjax.load("runs/cpu"), task="lane", resolution=240)
-    phi = nav.initial_state()
+    phi = nav.initial_state(pilot)
     for frame in camera:                       # (480, 640, 3) uint8 RGB
         phi, out = nav.step(pilot, frame, phi)  # out["v"], out["omega"]: the wheel command
 
@@ -62,9 +62,10 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     return Pilot({"model": params, "pos_embed": pos}, config)
 
 
-def initial_state():
-    """phi = 0: the integrating controller's steering state (unused by the proportional form)."""
-    return jnp.zeros((), jnp.float32)
+def initial_state(pilot: Pilot | None = None):
+    """The controller state of a new episode for `pilot`'s controller (vitjax/controller.initial_state): () 0 for
+    the authors' forms (the integrating form's steering state), a vector for the ground form; no pilot: ()."""
+    return controller.initial_state(None if pilot is None else pilot.config.controller)
 
 
 def frame_problem(frame) -> str | None:
@@ -97,7 +98,8 @@ def segment_and_steer(params, frame, phi, config: NavConfig):
     images = preprocess.normalize_uint8(resized)[None]  # (1, R, R, 3)
     class_map = segmenter.predict(params["model"], images, config.model, execution=config.execution,
                                   pos_embed=params["pos_embed"])[0]  # (R/8, R/8)
-    phi_next, out = controller.steer(class_map, phi, config.controller)
+    phi_next, out = controller.steer(class_map, phi, config.controller,
+                                     aspect=frame.shape[1] / frame.shape[0])  # the ground form projects
     out["class_map"] = class_map
     return phi_next, out
 

@@ -33,9 +33,8 @@ import math
 import numpy as np
 
 from nav.closedloop import infractions as inf
+from vitjax.ground_control import SIM_SPEED_GAIN, SIM_YAW_GAIN  # ground speed per unit v, yaw rate per omega
 
-YAW_GAIN = 0.4455  # yaw rate per unit omega (measured 0.44-0.45 in the simulator; model 15 * 0.1188 / 4)
-SPEED_GAIN = 0.699  # ground speed per unit v
 PREDICT_S = 0.15  # s: the simulator's command delay (duckietown_world ApplyDelay)
 PREVIEW_S = 0.25  # s: the yaw rate's time constant (1 / 4)
 LANE_CHANGE = 0.6  # m of progress for a lane change around an obstacle
@@ -93,10 +92,10 @@ class PrivilegedPolicy:
         e_h = _wrap(h - ap)
         ahead = int(round(max(u, 0.05) * PREVIEW_S / self.step))
         kappa = path["curvature"][(k + ahead) % len(path["curvature"])]
-        speed = max(u, SPEED_GAIN * self.v * 0.5)  # from rest, steer for the speed it is reaching
+        speed = max(u, SIM_SPEED_GAIN * self.v * 0.5)  # from rest, steer for the speed it is reaching
         rate = speed * kappa + speed * (self.k_y * e_y + self.k_h * math.sin(e_h))
         rate = rate + self.lead * (rate - w)  # push through the yaw rate's lag
-        omega = float(np.clip(rate / YAW_GAIN, -8.0, 8.0))
+        omega = float(np.clip(rate / SIM_YAW_GAIN, -8.0, 8.0))
         return self.v, omega, {"e_y": e_y, "e_h": e_h, "kappa": float(kappa), "index": k}
 
     # ---- reference ---------------------------------------------------------------------------------

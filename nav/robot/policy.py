@@ -24,10 +24,10 @@ class VitPolicy:
 
     def __init__(self, pilot: nav.Pilot):
         self.pilot = pilot
-        self.phi = nav.initial_state()
+        self.phi = nav.initial_state(self.pilot)
 
     def reset(self) -> None:
-        self.phi = nav.initial_state()
+        self.phi = nav.initial_state(self.pilot)
 
     def __call__(self, frame: np.ndarray):
         self.phi, out = nav.step(self.pilot, frame, self.phi)

@@ -11,52 +11,17 @@ normalised image coordinates, is scaled to the camera's pixel size (vector2pixel
 extrinsic homography H: [a, b, c] = H [u, v, 1], ground point (a/c, b/c, 0). The robot frame has x forward,
 y to the left and its origin on the ground below the wheel axle (the checkerboard offsets x_offset 0.191,
 y_offset 0.093 of ground_projection_node/default.yaml are measured from there). On a Duckiebot H comes from a
-checkerboard photo; the simulated camera has no calibration file, so H is built here from the camera model
-of gym-duckietown's Simulator._render_img (gym_duckietown/simulator.py, duckietown-gym-daffy 6.1.34):
-
-- the eye is CAMERA_FLOOR_DIST = 0.108 m above the floor and CAMERA_FORWARD_DIST = 0.066 m ahead of cur_pos,
-  the rotation centre (the modelview is glRotatef(CAMERA_ANGLE) * glTranslatef(0, 0, 0.066) * gluLookAt);
-- it is pitched down by CAMERA_ANGLE = 19.15 degrees;
-- gluPerspective(CAMERA_FOV_Y = 75, W / H): focal length f = (H / 2) / tan(37.5 deg) pixels, square pixels,
-  principal point at the image centre;
-- sim/server.py opens the simulator with distortion=False, so rectification is the identity.
-
-Pixel convention: OpenCV's (integer coordinates are pixel centres, as Canny/Hough report them); GL puts pixel
-i's centre at i + 0.5, so the principal point is (W/2 - 0.5, H/2 - 0.5). A domain-randomised camera (other
-height / tilt / fov) is passed as `camera`, the dict sim.client.SimClient.describe()["camera"] returns.
+checkerboard photo; the simulated camera has no calibration file, so H is built from the camera model of
+vitjax/camera.py (gym-duckietown's: 0.108 m up, 0.066 m ahead of the axle, pitched down 19.15 degrees, 75 degrees
+vertical field of view, principal point at the image centre); sim/server.py opens the simulator with
+distortion=False unless asked, so rectification is the identity. A domain-randomised camera (other height / tilt /
+fov) is passed as `camera`, the dict sim.client.SimClient.describe()["camera"] returns.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-# gym_duckietown/simulator.py: CAMERA_FLOOR_DIST, CAMERA_ANGLE, CAMERA_FOV_Y, CAMERA_FORWARD_DIST.
-# Same keys as the simulator server's meta()["camera"].
-SIM_CAMERA = {"height": 0.108, "tilt_deg": 19.15, "fov_y_deg": 75.0, "forward": 0.066}
-
-
-def camera_rotation(tilt_deg: float) -> np.ndarray:
-    """Rows: the camera's x (right), y (down) and z (optical axis) in the robot frame (x fwd, y left, z up)."""
-    t = math.radians(tilt_deg)
-    return np.array([[0.0, -1.0, 0.0],
-                     [-math.sin(t), 0.0, -math.cos(t)],
-                     [math.cos(t), 0.0, -math.sin(t)]])
-
-
-def intrinsics(width: int, height: int, fov_y_deg: float) -> np.ndarray:
-    """3x3 pinhole matrix of gluPerspective(fov_y, width / height) in OpenCV pixel coordinates."""
-    f = (height / 2.0) / math.tan(math.radians(fov_y_deg) / 2.0)
-    return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
-
-
-def ground_to_pixel_homography(width: int, height: int, camera: dict = SIM_CAMERA) -> np.ndarray:
-    """H_inv: [u, v, 1] ~ H_inv [x, y, 1] for a ground point (x, y, 0) of the robot frame."""
-    r = camera_rotation(camera["tilt_deg"])
-    centre = np.array([camera["forward"], 0.0, camera["height"]])
-    # p_cam = R (P - C) with P = (x, y, 0): the columns of R for x and y, and -R C for the constant.
-    m = np.column_stack([r[:, 0], r[:, 1], -r @ centre])
-    return intrinsics(width, height, camera["fov_y_deg"]) @ m
+from vitjax.camera import SIM_CAMERA, camera_rotation, ground_to_pixel_homography, intrinsics  # noqa: F401
 
 
 class GroundProjector:

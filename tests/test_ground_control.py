@@ -1,0 +1,195 @@
+"""The ground controller form (vitjax/ground_control.py) and its camera model (vitjax/camera.py): ground
+projection of known points, the lane model on drawn lines, the speed law, passing, one compile for a whole
+drive, and a short simulator drive around a duckie with perfect perception (nav/closedloop/label_driver.py).
+
+Run from the repo root:  .venv/bin/python -m pytest -q tests/test_ground_control.py
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from nav.closedloop import harness, infractions as inf
+from nav.closedloop.dtcore.ground_projection import GroundProjector
+from nav.closedloop.label_driver import LabelPolicy, patch_classes
+from sim import client as simclient
+from vitjax import camera, controller, ground_control, nav
+from vitjax.classes import CLASS_ID
+
+G = 30  # a 240 input's class map
+ASPECT = 4 / 3
+GROUND = controller.ControllerConfig(task="obstacles", form="ground")
+P = GROUND.ground
+_steer = jax.jit(controller.steer, static_argnums=(2, 3))
+
+
+def test_principal_ray_meets_the_floor_where_trigonometry_says():
+    """The image centre looks down the optical axis: forward + height / tan(tilt) ahead, on the centre line."""
+    c = camera.SIM_CAMERA
+    xy = camera.pixel_to_ground([[319.5, 239.5]], 640, 480)[0]
+    expect = c["forward"] + c["height"] / math.tan(math.radians(c["tilt_deg"]))
+    assert xy == pytest.approx([expect, 0.0], abs=1e-9)
+    # a pixel above the horizon has no ground point; dt-core's projector is the same camera model
+    assert np.isnan(camera.pixel_to_ground([[319.5, 0.0]], 640, 480)).all()
+    back = GroundProjector(640, 480).ground_to_pixel([[0.3, 0.05], [0.5, -0.1]])
+    assert camera.pixel_to_ground(back, 640, 480) == pytest.approx(np.array([[0.3, 0.05], [0.5, -0.1]]))
+
+
+def test_patch_points_are_the_pixels_of_the_stretched_grid():
+    """A (g, g) class map of a 4:3 frame: patch (i, j) is the camera pixel at its centre (or bottom edge)."""
+    x, y = camera.patch_ground_points(G, G, ASPECT)
+    w, h = G * 8 * ASPECT, G * 8
+    i, j = 25, 7
+    ref = camera.pixel_to_ground([[(j + 0.5) * w / G - 0.5, (i + 0.5) * h / G - 0.5]], w, h)[0]
+    assert (x[i, j], y[i, j]) == pytest.approx(tuple(ref), rel=1e-6)
+    bx, _ = camera.patch_ground_points(G, G, ASPECT, row_offset=1.0)
+    assert bx[i, j] < x[i, j]  # the bottom edge is nearer
+    c = camera.SIM_CAMERA  # the horizon: tilt above the optical axis, f = (h / 2) / tan(fov_y / 2) pixels
+    horizon = h / 2 - (h / 2) / math.tan(math.radians(c["fov_y_deg"] / 2)) * math.tan(math.radians(c["tilt_deg"]))
+    row = horizon / (h / G)  # 8.2 patch rows down
+    assert np.isnan(x[: int(row)]).all() and np.isfinite(x[int(row) + 1:]).all()  # sky on top, floor below
+    assert y[-1, 0] > 0 > y[-1, -1]  # y points left
+
+
+def lane_map(yellow_y=0.1325, white_y=-0.1325, obstacles=()):
+    """A class map whose patches lie on straight lines y = const on the ground, plus obstacle patches whose
+    bottom edge is at the given (x, y) ground points."""
+    x, y = camera.patch_ground_points(G, G, ASPECT)
+    cm = np.zeros((G, G), np.int32)
+    cm[np.isfinite(x) & (np.abs(y - yellow_y) < 0.02)] = CLASS_ID["yellow-lane"]
+    cm[np.isfinite(x) & (np.abs(y - white_y) < 0.025)] = CLASS_ID["white-lane"]
+    bx, by = camera.patch_ground_points(G, G, ASPECT, row_offset=1.0)
+    for ox, oy in obstacles:
+        d = np.where(np.isfinite(bx), np.hypot(bx - ox, (by - oy) * 3), np.inf)
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        cm[max(0, i - 2): i + 1, max(0, j - 1): j + 2] = CLASS_ID["duck"]  # standing on (ox, oy)
+    return cm
+
+
+def drive(cm, frames=5, config=GROUND):
+    phi = controller.initial_state(config)
+    for _ in range(frames):
+        phi, out = _steer(cm, phi, config, ASPECT)
+    return phi, {k: np.asarray(v) for k, v in out.items()}
+
+
+def test_centred_in_the_lane_it_drives_straight_at_full_speed():
+    _, out = drive(lane_map())
+    assert out["lane_model"][0] == pytest.approx(P.lane_width / 2, abs=0.01)  # yellow 13 cm left
+    assert abs(float(out["omega"])) < 0.1 and float(out["v"]) == pytest.approx(GROUND.v)
+    assert not out["passing"] and float(out["obstacle_ahead_m"]) == 1e3
+
+
+def test_off_centre_it_steers_back():
+    """Robot 5 cm right of the centre (lines 5 cm further left): turn left; 5 cm left: turn right."""
+    _, right = drive(lane_map(0.1825, -0.0825))
+    _, left = drive(lane_map(0.0825, -0.1825))
+    assert float(right["omega"]) > 0.3 and float(left["omega"]) < -0.3
+
+
+@pytest.mark.parametrize("distance", [0.30, 0.40, 0.50])
+def test_speed_law_slows_for_what_cannot_be_passed(distance):
+    """An obstacle in our lane and one in the other lane beside it: no pass, v follows the speed law."""
+    cm = lane_map(obstacles=[(distance, 0.0), (distance + 0.05, 0.265)])
+    _, out = drive(cm)
+    seen = float(out["obstacle_ahead_m"])
+    assert seen == pytest.approx(distance, abs=0.05)
+    assert not out["passing"]
+    expect = GROUND.v * min(1.0, max(0.0, (seen - P.stop) / (P.slow - P.stop)))
+    assert float(out["v"]) == pytest.approx(expect, rel=1e-5)
+    assert 0 < float(out["v"]) < GROUND.v
+
+
+def test_stops_before_a_blocked_lane_and_does_not_spin():
+    _, out = drive(lane_map(obstacles=[(0.2, 0.0), (0.25, 0.265)]))
+    assert float(out["v"]) == 0.0 and float(out["omega"]) == 0.0
+
+
+def test_passes_on_the_left_when_the_other_lane_is_free():
+    phi, out = drive(lane_map(obstacles=[(0.5, 0.0)]), frames=2)
+    assert out["passing"] and float(out["omega"]) > 0.5  # towards the other lane
+    assert float(out["v"]) == pytest.approx(GROUND.v)  # nothing in the lane it drives to
+    assert float(phi[3]) == pytest.approx(float(out["obstacle_ahead_m"]) + P.pass_extra, abs=0.01)
+    # out of view, the pass goes on for the distance left, then ends
+    cm = lane_map()
+    for _ in range(5):
+        phi, out = _steer(cm, phi, GROUND, ASPECT)
+    assert bool(out["passing"])
+    frames = int(float(phi[3]) / (P.speed_gain * GROUND.v * P.period)) + 2
+    for _ in range(frames):
+        phi, out = _steer(cm, phi, GROUND, ASPECT)
+    assert not bool(out["passing"])
+
+
+def test_hand_still_stops_the_ground_form():
+    cm = lane_map()
+    cm[-12:, :] = CLASS_ID["hand"]
+    _, out = drive(cm, frames=1)
+    assert float(out["v"]) == 0.0 and float(out["omega"]) == 0.0
+
+
+def test_the_authors_forms_are_unchanged_by_the_third():
+    """Same masks and numbers as before for proportional and integrating; phi stays a scalar for them."""
+    cm = lane_map(0.1825, -0.0825)
+    for form in ("proportional", "integrating"):
+        cfg = controller.ControllerConfig(task="lane", form=form)
+        phi = controller.initial_state(cfg)
+        assert phi.shape == ()
+        _, out = _steer(cm, phi, cfg, ASPECT)
+        left, right = controller.navigation_masks(cm, cfg)
+        assert float(out["left_energy"]) > 0 and np.asarray(out["left"]) == pytest.approx(np.asarray(left))
+
+
+def test_one_compile_for_a_whole_drive():
+    """nav.step with a ground-form pilot: one compiled variant for every frame of a drive, state a vector."""
+    from vitjax import heads, segmenter, vit
+
+    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=1), heads.HeadConfig("linear", 7))
+    key = jax.random.key(0)
+    params = {"backbone": vit.init(key, cfg.backbone), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
+    model = segmenter.Segmenter(params, cfg, tuple(range(7)), 64, {})
+    pilot = nav.pilot(model, task="obstacles", resolution=64, form="ground")
+    phi = nav.initial_state(pilot)
+    assert phi.shape == (ground_control.STATE,)
+    before = nav.compiled_cache_size()
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        phi, out = nav.step(pilot, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), phi)
+    assert nav.compiled_cache_size() == before + 1
+    assert phi.shape == (ground_control.STATE,) and np.isfinite(np.asarray(phi)).all()
+
+
+def test_patch_classes_follow_the_training_targets_rule():
+    from train.datasets.augment import targets
+
+    labels = np.random.default_rng(1).integers(0, 7, (120, 160)).astype(np.uint8)
+    assert (patch_classes(labels, 240) == targets(labels, 240)).all()
+
+
+@pytest.mark.skipif(not simclient.available(), reason="simulator venv missing: run `bash sim/setup.sh`")
+def test_short_drive_around_a_duckie_without_a_major():
+    """Perfect perception on the training obstacle map: from 1.2 m before the duckie in the outer lane, 7 s of
+    driving pass it (progress beyond it) with no collision, no off-road."""
+    name = "vitjax_obstacles"
+    track = inf.Track.from_map(harness.map_path(name))
+    with simclient.SimClient(name, 160, 120) as sim:
+        sim.reset(seed=0)
+        duck = next(o for o in sim.objects() if o["kind"] == "duckie" and track.road_coords(o["x"], o["z"])
+                    is not None)
+        s_duck = track.project(duck["x"], duck["z"])[0]
+        frame, info = sim.set_pose(*track.lane_pose(s_duck - 1.2, +1))
+        policy = LabelPolicy(sim, GROUND, resolution=160)
+        major = inf.MajorDetector(contact_is_minor=True)
+        progress = inf.Progress(track, +1, track.project(*info["pos"])[0])
+        passed = False
+        for k in range(7 * 30):
+            v, omega, out = policy(frame)
+            passed |= bool(out["passing"])
+            frame, info = sim.step(v, omega)
+            progress.update(track.project(*info["pos"])[0])
+            reason = major.update(k / 30, info, progress.value)
+            assert reason in (None, "contact"), (reason, k, info["pos"])
+        assert passed and progress.value > 1.5  # it went past the duckie, not stopped before it

@@ -1,0 +1,179 @@
+"""The "ground" controller form: the class map projected onto the floor, a lane model fitted to the lines, pure
+pursuit of a lane centre, a speed law for what is ahead, and passing in the other lane when it is free.
+
+    cfg = ControllerConfig(task="obstacles", form="ground")     # vitjax/controller.py selects this form
+    phi = initial_state(cfg.ground)                               # (STATE,) float32
+    phi, out = step(class_map, phi, cfg.ground, v_max=cfg.v, omega_max=cfg.omega_max, aspect=4 / 3)
+
+Why a third form (the authors' two are kept as they are): their steering is a difference of image-half energies,
+so an obstacle straight ahead puts equal energy in both halves and the command cancels; nothing slows down; and
+the robot has no notion of which lane it is in. Here, per frame (all shapes static, one compiled call):
+
+1. Every patch centre of the (g, g) class map is put on the ground (vitjax/camera.py: the camera's height, tilt
+   and field of view, the frame's aspect ratio; trace-time constants), x forward and y left of the wheel axle.
+2. Lane model: the yellow line is y = a + b x + c x^2 over the band `near` <= x <= `far`. Yellow patches are
+   on it; a white patch is our lane's right line, lane_width to its right, unless it lies more than half a
+   lane width left of it (then it is the other lane's outer line, lane_width to its left); each a residual of one weighted least-squares fit (robust: a second pass
+   down-weights patches far off the first fit), pulled towards the previous frame's model moved by the
+   previous command (`prior` patches' worth): the filter across frames, which also carries the model through
+   frames with no line in view.
+3. Obstacles (duck, duckiebot, sign): the bottom edge of each object's patches is where it stands. The nearest
+   one within `corridor` of our lane's centre is `ahead`; the same for the other lane is `other`.
+4. Passing: when `ahead` is nearer than `pass_trigger` and the other lane is free `pass_clear` beyond it, the
+   target becomes the other lane's centre until the robot has driven `pass_extra` past the object (the
+   distance left is state, counted down by the previous command's speed).
+5. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) for the nearest object d in the lane being
+   driven to: it slows for what is near and stops for what cannot be passed.
+6. Pure pursuit: the target lane's centre `lookahead` m ahead, yaw rate = ground speed x 2 y / (x^2 + y^2);
+   omega = yaw rate / yaw_gain (DuckietownEnv's command-to-motion gains, measured in the simulator).
+
+phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev].
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from vitjax import camera
+from vitjax.classes import CLASS_ID
+
+# gym-duckietown 6.1.34, measured: ground speed = SPEED_GAIN * v m/s, yaw rate = YAW_GAIN * omega rad/s (DuckietownEnv's
+# [v, omega] -> wheel duty -> duckietown_world's DB18 model); nav/closedloop/privileged.py uses the same numbers.
+SIM_SPEED_GAIN = 0.699
+SIM_YAW_GAIN = 0.4455
+OBSTACLE_CLASSES = ("duckiebot", "duck", "sign")
+STATE = 6  # a, b, c, pass_left_m, v_prev, omega_prev
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundParams:
+    """The ground form's parameters (metres, seconds); frozen, recorded with every results JSON."""
+
+    camera_height: float = camera.SIM_CAMERA["height"]
+    camera_tilt_deg: float = camera.SIM_CAMERA["tilt_deg"]
+    camera_fov_y_deg: float = camera.SIM_CAMERA["fov_y_deg"]
+    camera_forward: float = camera.SIM_CAMERA["forward"]
+    speed_gain: float = SIM_SPEED_GAIN
+    yaw_gain: float = SIM_YAW_GAIN
+    lane_width: float = 0.265  # yellow middle to white middle (0.444-0.476 tile of 0.585 m)
+    near: float = 0.12  # m ahead of the axle: the band where the lines are read
+    far: float = 0.32
+    prior: float = 1.0  # weight of the previous frame's lane model, in patches
+    robust: float = 0.1  # m: residual scale of the second, down-weighting pass
+    law: str = "tracking"  # "pursuit" (of the centre `lookahead` ahead) or "tracking" (Kanayama's, k_y, k_h)
+    lookahead: float = 0.22  # m: pure pursuit's target distance
+    k_y: float = 60.0  # 1/m^2: tracking, lateral gain (nav/closedloop/privileged.py's)
+    k_h: float = 15.0  # 1/m: tracking, heading gain
+    preview: float = 0.1  # m: tracking, where the lane's curvature is read
+    corridor: float = 0.12  # m either side of a lane centre that counts as in that lane
+    stop: float = 0.22  # m: the speed law's zero
+    slow: float = 0.55  # m: full speed beyond
+    pass_trigger: float = 0.75  # m: change lanes when an object in ours is nearer
+    pass_clear: float = 0.6  # m: the other lane must be free this far beyond the object
+    pass_extra: float = 0.45  # m: stay in the other lane this far past the object's near edge
+    period: float = 1.0 / 30.0  # s between frames (the loop's control period)
+
+    def camera(self) -> dict:
+        return {"height": self.camera_height, "tilt_deg": self.camera_tilt_deg,
+                "fov_y_deg": self.camera_fov_y_deg, "forward": self.camera_forward}
+
+
+def initial_state(p: GroundParams):
+    """The robot centred in its lane, heading along it, not passing, at rest."""
+    return jnp.asarray([p.lane_width / 2, 0, 0, 0, 0, 0], jnp.float32)
+
+
+def _predicted(phi, p: GroundParams):
+    """The previous lane model moved into this frame by the previous command (small-angle motion)."""
+    a, b, c = phi[0], phi[1], phi[2]
+    ds = p.speed_gain * phi[4] * p.period  # m driven
+    dth = p.yaw_gain * phi[5] * p.period  # rad turned (left +)
+    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c]), ds
+
+
+def _fit(x, y, offset, weight, prior_model, p: GroundParams):
+    """Weighted least squares of y - offset = a + b x + c x^2 with a prior -> (3,) model; two passes."""
+    basis = jnp.stack([jnp.ones_like(x), x, x * x], axis=-1)  # (n, 3)
+    target = y - offset
+
+    def solve(w):
+        normal = (basis * w[:, None]).T @ basis + p.prior * jnp.eye(3)
+        rhs = (basis * w[:, None]).T @ target + p.prior * prior_model
+        return jnp.linalg.solve(normal, rhs)
+
+    first = solve(weight)
+    residual = target - basis @ first
+    return solve(weight / (1.0 + (residual / p.robust) ** 2))
+
+
+def _centre(model, x, offset):
+    """The lateral position (m) at x of the line `offset` m left of the yellow, measured across the lane."""
+    slope = model[1] + 2 * model[2] * x
+    return model[0] + model[1] * x + model[2] * x * x + offset * jnp.sqrt(1.0 + slope * slope)
+
+
+def _nearest(bx, by, on_obstacle, centre_offset, model, p: GroundParams):
+    """Distance (m, 1e3 if none) of the nearest obstacle bottom edge within `corridor` of a lane centre."""
+    centre = _centre(model, bx, centre_offset)
+    inside = on_obstacle & (jnp.abs(by - centre) < p.corridor)
+    return jnp.min(jnp.where(inside, bx, 1e3))
+
+
+def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect: float):
+    """(phi_next, out) for one (g, g) class map of a camera frame of width / height `aspect`."""
+    gh, gw = class_map.shape[-2:]
+    cx, cy = camera.patch_ground_points(gh, gw, aspect, p.camera())  # (g, g) patch centres
+    bx, by = camera.patch_ground_points(gh, gw, aspect, p.camera(), row_offset=1.0)  # (g, g) bottom edges
+    band = np.isfinite(cx) & (cx >= p.near) & (cx <= p.far)
+    cx, cy = np.nan_to_num(cx).ravel(), np.nan_to_num(cy).ravel()
+    ok_bottom = np.isfinite(bx) & (bx > 0)
+    bx, by = np.nan_to_num(bx, nan=1e3), np.nan_to_num(by)
+
+    predicted, ds = _predicted(phi, p)
+    cm = class_map.reshape(-1)
+    yellow = (cm == CLASS_ID["yellow-lane"]) & band.ravel()
+    white = (cm == CLASS_ID["white-lane"]) & band.ravel()
+    # Parallel lines lane_width apart are lane_width * sqrt(1 + slope^2) apart along y where the lane runs at
+    # a slope to the robot (in curves 40 degrees and more): the predicted model's slope at each patch.
+    across = p.lane_width * jnp.sqrt(1.0 + (predicted[1] + 2 * predicted[2] * cx) ** 2)  # (g*g,)
+    # a white patch nearer our side than halfway to the other lane's outer line is our lane's right line
+    ours = cy < predicted[0] + predicted[1] * cx + predicted[2] * cx * cx + across / 2
+    offset = jnp.where(yellow, 0.0, jnp.where(ours, -across, across))
+    model = _fit(jnp.asarray(cx), jnp.asarray(cy), offset, (yellow | white).astype(jnp.float32), predicted, p)
+
+    obstacle = jnp.isin(class_map, jnp.asarray([CLASS_ID[n] for n in OBSTACLE_CLASSES]))
+    below = jnp.concatenate([obstacle[1:], jnp.zeros_like(obstacle[:1])], axis=0)  # the patch under each
+    on_obstacle = obstacle & ~below & ok_bottom
+    half = p.lane_width / 2  # near the robot the lane runs nearly along x
+    ahead = _nearest(bx, by, on_obstacle, -half, model, p)
+    other = _nearest(bx, by, on_obstacle, half, model, p)
+
+    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear)
+    pass_left = jnp.maximum(phi[3] - ds, jnp.where(trigger, ahead + p.pass_extra, 0.0))
+    passing = pass_left > 0
+    d_path = jnp.where(passing, other, ahead)
+    v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0)
+
+    side = jnp.where(passing, 1.0, -1.0)  # the target lane's centre: half a lane left or right of the yellow
+    if p.law == "pursuit":
+        la = p.lookahead
+        y_target = _centre(model, la, side * half)
+        curvature = 2.0 * y_target / (la * la + y_target * y_target)
+    else:  # "tracking": Kanayama's law on the centre's offset and heading at the axle, its curvature ahead
+        y_target = _centre(model, 0.0, side * half)
+        slope = model[1] + 2 * model[2] * p.preview
+        kappa = 2 * model[2] / (1.0 + slope * slope) ** 1.5
+        curvature = kappa + p.k_y * y_target + p.k_h * jnp.sin(jnp.arctan(model[1]))
+    omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
+    omega = jnp.where(v > 0, omega, 0.0)  # stopped: do not spin in place
+
+    lines = (yellow | white).reshape(gh, gw).astype(jnp.float32)
+    left = lines * (cy.reshape(gh, gw) > 0)
+    right = lines * (cy.reshape(gh, gw) <= 0)
+    phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega])]).astype(jnp.float32)
+    out = {"left": left, "right": right, "left_energy": jnp.sum(left), "right_energy": jnp.sum(right),
+           "steer": y_target, "v": v, "omega": omega, "lane_model": model, "obstacle_ahead_m": ahead,
+           "obstacle_other_m": other, "passing": passing}
+    return phi_next, out
