@@ -6,6 +6,8 @@
 #   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
 #   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv, dtcore (vitjax_loop)
 #   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16 (vitjax_loop)
+#   bash results/closed_loop.sh ground          # rows labels_ground, vit1_240_ground, vit1_240 (the authors'
+#                                               # proportional form, same model), dtcore_agent_v022 (our speed)
 #   INCIDENTS=1 bash results/closed_loop.sh ... # also --incidents $PLOTS/incidents/ROW_MAP (the causes column)
 #   bash results/closed_loop.sh layouts ROW     # ROW on random layouts 0-9 of vitjax_heldout_obstacles
 #                                               # (results/closed_loop/layouts/ROW_vitjax_heldout_obstacles_layoutK.json)
@@ -28,11 +30,17 @@ row_args() {  # the nav.evaluate arguments of a row
     privileged_plus007) echo "--baseline privileged --offset 0.07 --sim-resolution 160x120" ;;
     privileged_minus007) echo "--baseline privileged --offset -0.07 --sim-resolution 160x120" ;;
     dtcore_agent) echo "--baseline dt-core-agent --max-seconds 300 --latency-frames 1 --sim-resolution 320x240" ;;
+    dtcore_agent_v022) echo "--baseline dt-core-agent --speed 0.22 --max-seconds 300 --latency-frames 1 --sim-resolution 320x240" ;;
     dtcore) echo "--baseline dt-core --latency-frames 1 --sim-resolution 320x240" ;;
+    labels_ground) echo "--baseline labels --controller ground --resolution 240 --latency-frames 1 --sim-resolution 320x240" ;;
     hsv) echo "--baseline hsv --resolution 240 --latency-frames 1 --sim-resolution 320x240" ;;
     vit1_240_bf16) echo "--run runs/sim --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
     vit3_240_bf16) echo "--run runs/cpu --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
     vit1_480_bf16) echo "--run runs/sim --resolution 480 --compute-dtype bfloat16 --sim-resolution 640x480" ;;
+    vit1_240) echo "--run runs/sim --resolution 240 --sim-resolution 320x240" ;;
+    vit1_240_integrating) echo "--run runs/sim --resolution 240 --controller integrating --sim-resolution 320x240" ;;
+    vit1_240_ground) echo "--run runs/sim --resolution 240 --controller ground --sim-resolution 320x240" ;;
+    vit1_240_ground_v010) echo "--run runs/sim --resolution 240 --controller ground --speed 0.1 --max-seconds 300 --sim-resolution 320x240" ;;
     *) return 1 ;;
   esac
 }
@@ -69,9 +77,11 @@ case "${1:-}" in
   yardstick) for r in privileged privileged_plus007 privileged_minus007; do run_row "$r"; done ;;
   baselines)  # dt-core with its default parameter files on vitjax_loop only: it fails on the grass
     run_row dtcore_agent; run_row hsv; run_row dtcore vitjax_loop ;;
+  ground)  # our controller form, with perfect perception and with the ViT, beside the authors' form and dt-core
+    run_row labels_ground; run_row vit1_240_ground; run_row vit1_240; run_row dtcore_agent_v022 ;;
   vit)  # ViT-1 at 480 renders 640x480 frames and holds each command several frames: vitjax_loop only
     run_row vit1_240_bf16; run_row vit3_240_bf16; run_row vit1_480_bf16 vitjax_loop ;;
-  "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ROW [MAP ...]" >&2; exit 2 ;;
+  "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ground|ROW [MAP ...]" >&2; exit 2 ;;
   *) row=$1; shift; run_row "$row" "$@" ;;
 esac
 "$PY" -m results.render

@@ -87,8 +87,10 @@ def _loop_cell(run: dict, max_seconds: float) -> str:
 
 
 # Row order within a table: the yardstick first, then the learned drivers, then the classical baselines.
-DRIVER_ORDER = ("privileged", "vit-", "dt-core", "dt-core-agent", "hsv")
-BASELINE_NAMES = {"dt-core": "dt-core lane follower", "dt-core-agent": "dt-core lane follower, agent.yaml"}
+DRIVER_ORDER = ("privileged", "labels", "vit-", "dt-core", "dt-core-agent", "hsv")
+BASELINE_NAMES = {"dt-core": "dt-core lane follower", "dt-core-agent": "dt-core lane follower, agent.yaml",
+                  "labels (ground)": "simulator labels (perfect perception), ground controller",
+                  "labels (proportional)": "simulator labels (perfect perception), proportional controller"}
 
 
 def _driver(name: str, rec: dict) -> tuple[tuple, str]:
@@ -105,13 +107,18 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
     if model.startswith("privileged"):
         offset = rec.get("offset_m") or 0.0
         return (0, offset != 0, -offset), "privileged (true pose)" + (f", {offset * 100:+.0f} cm" if offset else "")
+    form = (rec.get("controller") or {}).get("form", "proportional")
+    speed = rec.get("speed")
+    at = "" if speed is None else f", v {speed:.2f}"
     if model.startswith("vit-"):
         dtype = rec.get("compute_dtype") or "float32"
         label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
-        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or ""), label
+        label += "" if form == "proportional" else f", {form} controller"
+        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0), label + at
     rank = next((i for i, prefix in enumerate(DRIVER_ORDER) if model == prefix or model.startswith(prefix + " ")),
                 len(DRIVER_ORDER))
-    return (rank, model), BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
+    label = BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
+    return (rank, model, speed or 0), label + at
 
 
 # Within a driver: the training maps, then the held-out ones (nav/evaluate.py SCENES, HELD_OUT), then others.

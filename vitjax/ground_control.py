@@ -1,5 +1,5 @@
-"""The "ground" controller form: the class map projected onto the floor, a lane model fitted to the lines, pure
-pursuit of a lane centre, a speed law for what is ahead, and passing in the other lane when it is free.
+"""The "ground" controller form: the class map projected onto the floor, a lane model fitted to the lines, a
+tracking law on that lane, a speed law for what is ahead, and passing in the other lane when it is free.
 
     cfg = ControllerConfig(task="obstacles", form="ground")     # vitjax/controller.py selects this form
     phi = initial_state(cfg.ground)                               # (STATE,) float32
@@ -9,24 +9,33 @@ Why a third form (the authors' two are kept as they are): their steering is a di
 so an obstacle straight ahead puts equal energy in both halves and the command cancels; nothing slows down; and
 the robot has no notion of which lane it is in. Here, per frame (all shapes static, one compiled call):
 
-1. Every patch centre of the (g, g) class map is put on the ground (vitjax/camera.py: the camera's height, tilt
-   and field of view, the frame's aspect ratio; trace-time constants), x forward and y left of the wheel axle.
-2. Lane model: the yellow line is y = a + b x + c x^2 over the band `near` <= x <= `far`. Yellow patches are
-   on it; a white patch is our lane's right line, lane_width to its right, unless it lies more than half a
-   lane width left of it (then it is the other lane's outer line, lane_width to its left); each a residual of one weighted least-squares fit (robust: a second pass
-   down-weights patches far off the first fit), pulled towards the previous frame's model moved by the
-   previous command (`prior` patches' worth): the filter across frames, which also carries the model through
-   frames with no line in view.
-3. Obstacles (duck, duckiebot, sign): the bottom edge of each object's patches is where it stands. The nearest
-   one within `corridor` of our lane's centre is `ahead`; the same for the other lane is `other`.
-4. Passing: when `ahead` is nearer than `pass_trigger` and the other lane is free `pass_clear` beyond it, the
-   target becomes the other lane's centre until the robot has driven `pass_extra` past the object (the
-   distance left is state, counted down by the previous command's speed).
+1. Every patch of the (g, g) class map is put on the ground (vitjax/camera.py: the camera's height, tilt and
+   field of view, the frame's aspect ratio; trace-time constants), x forward and y left of the wheel axle.
+2. Lane model: the yellow line is y = a + b x + c x^2 over the band `near` <= x <= `far`. Yellow patches lie
+   on it; a white patch is our lane's right line, one lane width (measured across the lane, so more along y
+   where the lane runs at an angle) to its right, unless it lies over half a lane width left of it (then it
+   is the other lane's outer line). One weighted least-squares fit of all of them, robust (a second pass
+   down-weights patches far off the first), pulled towards the previous frame's model moved by the previous
+   command (`prior` patches' worth, its x^2 term fading by `curvature_fade`): the filter across frames, which
+   also carries the model through frames with no line in view.
+3. Obstacles: the bottom patch of each column of a duckie or duckiebot is where it stands. The nearest one within
+   `corridor` of our lane's centre is `ahead`, of the other lane's `other` (beyond the band the lane is taken
+   to go on straight). Signs stand beside the road: they are never passed, they only slow the robot.
+4. Passing: when `ahead` is nearer than `pass_trigger`, the other lane is free `pass_clear` beyond it and the
+   lane is straight where it is read (a pass is never started into a curve, where the lanes ahead are
+   extrapolated), the target becomes the other lane until the robot has driven `pass_extra` past the object
+   (the distance left is state, counted down by the commanded speed). A pass into something nearer than what
+   it passes is called off.
 5. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) for the nearest object d in the lane being
-   driven to: it slows for what is near and stops for what cannot be passed.
-6. Pure pursuit: the target lane's centre `lookahead` m ahead, yaw rate = ground speed x 2 y / (x^2 + y^2);
-   omega = yaw rate / yaw_gain (DuckietownEnv's command-to-motion gains, measured in the simulator).
+   driven: it slows for what is near and stops for what cannot be passed (and does not turn while stopped).
+6. Steering, law "tracking" (the default; nav/closedloop/privileged.py's law on the true pose, Kanayama et al.):
+   yaw rate = u (kappa + k_y e + k_h sin(heading error)) with e the target lane centre's offset at the axle
+   (clipped to `max_offset`, so a lane change runs at a bounded angle), kappa the model's curvature `preview`
+   ahead and u the ground speed; law "pursuit": pure pursuit of the centre `lookahead` ahead. omega = yaw rate /
+   yaw_gain (DuckietownEnv's command-to-motion gains, measured in the simulator).
 
+The parameters were tuned on the training maps with perfect perception (nav.evaluate --baseline labels) and
+frozen before any held-out map or random layout was driven; every results JSON records them.
 phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev].
 """
 from __future__ import annotations
@@ -43,7 +52,7 @@ from vitjax.classes import CLASS_ID
 # [v, omega] -> wheel duty -> duckietown_world's DB18 model); nav/closedloop/privileged.py uses the same numbers.
 SIM_SPEED_GAIN = 0.699
 SIM_YAW_GAIN = 0.4455
-OBSTACLE_CLASSES = ("duckiebot", "duck", "sign")
+ROAD_OBSTACLES = ("duckiebot", "duck")  # passed in the other lane; a "sign" only slows the robot
 STATE = 6  # a, b, c, pass_left_m, v_prev, omega_prev
 
 
@@ -62,18 +71,26 @@ class GroundParams:
     far: float = 0.32
     prior: float = 1.0  # weight of the previous frame's lane model, in patches
     robust: float = 0.1  # m: residual scale of the second, down-weighting pass
+    curvature_fade: float = 0.9  # per frame, of the previous model's x^2 term in the prior
     law: str = "tracking"  # "pursuit" (of the centre `lookahead` ahead) or "tracking" (Kanayama's, k_y, k_h)
     lookahead: float = 0.22  # m: pure pursuit's target distance
     k_y: float = 60.0  # 1/m^2: tracking, lateral gain (nav/closedloop/privileged.py's)
     k_h: float = 15.0  # 1/m: tracking, heading gain
     preview: float = 0.1  # m: tracking, where the lane's curvature is read
+    max_offset: float = 0.1  # m: tracking, the lateral error it acts on at most (changes lanes at asin(k_y x / k_h))
     corridor: float = 0.12  # m either side of a lane centre that counts as in that lane
     stop: float = 0.22  # m: the speed law's zero
     slow: float = 0.55  # m: full speed beyond
     pass_trigger: float = 0.75  # m: change lanes when an object in ours is nearer
     pass_clear: float = 0.6  # m: the other lane must be free this far beyond the object
     pass_extra: float = 0.45  # m: stay in the other lane this far past the object's near edge
+    pass_max_slope: float = 0.35  # start a pass only with the lane within atan(0.35) = 19 degrees of the heading
+    pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
+
+    def __post_init__(self):
+        if self.law not in ("tracking", "pursuit"):
+            raise ValueError(f"law must be 'tracking' or 'pursuit', got {self.law!r}")
 
     def camera(self) -> dict:
         return {"height": self.camera_height, "tilt_deg": self.camera_tilt_deg,
@@ -90,7 +107,8 @@ def _predicted(phi, p: GroundParams):
     a, b, c = phi[0], phi[1], phi[2]
     ds = p.speed_gain * phi[4] * p.period  # m driven
     dth = p.yaw_gain * phi[5] * p.period  # rad turned (left +)
-    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c]), ds
+    # the x^2 term is weakly seen over the band: without lines bending it, it fades (roads are mostly straight)
+    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c * p.curvature_fade]), ds
 
 
 def _fit(x, y, offset, weight, prior_model, p: GroundParams):
@@ -114,9 +132,19 @@ def _centre(model, x, offset):
     return model[0] + model[1] * x + model[2] * x * x + offset * jnp.sqrt(1.0 + slope * slope)
 
 
+def _standing(class_map, names, ok_bottom):
+    """(g, g) bool: the bottom patch of each column run of the `names` classes (where the object stands)."""
+    hit = jnp.isin(class_map, jnp.asarray([CLASS_ID[n] for n in names]))
+    below = jnp.concatenate([hit[1:], jnp.zeros_like(hit[:1])], axis=0)  # the patch under each
+    return hit & ~below & ok_bottom
+
+
 def _nearest(bx, by, on_obstacle, centre_offset, model, p: GroundParams):
-    """Distance (m, 1e3 if none) of the nearest obstacle bottom edge within `corridor` of a lane centre."""
-    centre = _centre(model, bx, centre_offset)
+    """Distance (m, 1e3 if none) of the nearest obstacle bottom edge within `corridor` of a lane centre. Beyond
+    the band the lines were read in the lane goes on straight (a quadratic extrapolated past a curve's exit
+    would bend the lane onto the objects of the other one)."""
+    inside_band = jnp.minimum(bx, p.far)
+    centre = _centre(model, inside_band, centre_offset) + (bx - inside_band) * (model[1] + 2 * model[2] * p.far)
     inside = on_obstacle & (jnp.abs(by - centre) < p.corridor)
     return jnp.min(jnp.where(inside, bx, 1e3))
 
@@ -143,17 +171,25 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     offset = jnp.where(yellow, 0.0, jnp.where(ours, -across, across))
     model = _fit(jnp.asarray(cx), jnp.asarray(cy), offset, (yellow | white).astype(jnp.float32), predicted, p)
 
-    obstacle = jnp.isin(class_map, jnp.asarray([CLASS_ID[n] for n in OBSTACLE_CLASSES]))
-    below = jnp.concatenate([obstacle[1:], jnp.zeros_like(obstacle[:1])], axis=0)  # the patch under each
-    on_obstacle = obstacle & ~below & ok_bottom
     half = p.lane_width / 2  # near the robot the lane runs nearly along x
-    ahead = _nearest(bx, by, on_obstacle, -half, model, p)
-    other = _nearest(bx, by, on_obstacle, half, model, p)
+    # what stands in a lane (duckies, duckiebots) is passed; a sign stands beside the road, where an
+    # extrapolated lane can seem to run before a curve: it only slows the robot down
+    road = _standing(class_map, ROAD_OBSTACLES, ok_bottom)
+    ahead = _nearest(bx, by, road, -half, model, p)
+    other = _nearest(bx, by, road, half, model, p)
+    signs = _standing(class_map, ("sign",), ok_bottom)
+    sign_ahead = _nearest(bx, by, signs, -half, model, p)
+    sign_other = _nearest(bx, by, signs, half, model, p)
 
-    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear)
+    # Only on a straight stretch, heading along it: in and before a curve the lane ahead is extrapolated, and
+    # the objects beyond the curve would seem to be in it.
+    straight = (jnp.abs(model[1]) < p.pass_max_slope) & (jnp.abs(2 * model[2]) < p.pass_max_curvature)
+    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear) & straight
     pass_left = jnp.maximum(phi[3] - ds, jnp.where(trigger, ahead + p.pass_extra, 0.0))
+    # a pass into something nearer than what it passes is called off: back to our lane (or stop before both)
+    pass_left = jnp.where((other < ahead) & (other < p.slow), 0.0, pass_left)
     passing = pass_left > 0
-    d_path = jnp.where(passing, other, ahead)
+    d_path = jnp.minimum(jnp.where(passing, other, ahead), jnp.where(passing, sign_other, sign_ahead))
     v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0)
 
     side = jnp.where(passing, 1.0, -1.0)  # the target lane's centre: half a lane left or right of the yellow
@@ -165,7 +201,8 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         y_target = _centre(model, 0.0, side * half)
         slope = model[1] + 2 * model[2] * p.preview
         kappa = 2 * model[2] / (1.0 + slope * slope) ** 1.5
-        curvature = kappa + p.k_y * y_target + p.k_h * jnp.sin(jnp.arctan(model[1]))
+        offset = jnp.clip(y_target, -p.max_offset, p.max_offset)  # a lane change at a bounded angle
+        curvature = kappa + p.k_y * offset + p.k_h * jnp.sin(jnp.arctan(model[1]))
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
     omega = jnp.where(v > 0, omega, 0.0)  # stopped: do not spin in place
 
