@@ -3,6 +3,7 @@
     python -m nav.run --run runs/cpu --source sim:vitjax_loop --task lane --resolution 240 --frames 300 --record runs/drive.mp4
     python -m nav.run --run runs/cpu --source drive.mp4 --task obstacles --commands runs/commands.jsonl
     python -m nav.run --run runs/cpu --source 0 --task lane           # camera index 0
+    python -m nav.run --run runs/sim --source sim:vitjax_obstacles --task obstacles --form ground --frames 600
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --host vitbot.local --resolution 240   # a robot
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --calibration kinematics/vitbot.yaml
 
@@ -23,7 +24,9 @@ import sys
 from pathlib import Path
 
 from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
+from vitjax.controller import FORMS
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
+from vitjax.ground_control import GroundParams
 
 
 def _video_only(path) -> str | None:
@@ -58,7 +61,9 @@ def main(argv=None) -> int:
                         help="sim[:MAP], duckiebot:NAME, a video file, a camera index, or a folder")
     parser.add_argument("--task", choices=("lane", "obstacles"), default="lane")
     parser.add_argument("--resolution", type=int, default=None, help="network input R (default: training R)")
-    parser.add_argument("--form", choices=("proportional", "integrating"), default="proportional")
+    parser.add_argument("--form", choices=FORMS, default="proportional",
+                        help="controller: the authors' proportional (default) or integrating form, or ground "
+                             "(vitjax/ground_control.py: lane model, speed law, passing)")
     parser.add_argument("--compute-dtype", choices=DRIVING_DTYPES, default="auto",
                         help="ViT matmuls: bfloat16 (f32 accumulation) or float32; auto (default): bf16 on a GPU/TPU "
                              "or a CPU with AVX512-BF16/AMX, else float32")
@@ -93,7 +98,8 @@ def main(argv=None) -> int:
                 check_output(check_writable(path, flag), overwrite=True, owner=owner, inputs=inputs, flag=flag)
         model = vitjax.load(args.run)
         pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
-                                  compute_dtype=driving_dtype(args.compute_dtype))
+                                  compute_dtype=driving_dtype(args.compute_dtype),
+                                  ground=GroundParams(period=1.0 / args.rate))  # its state moves at the loop rate
         if args.source.startswith("duckiebot:"):
             from nav.robot import duckiebot  # OpenCV; the SDK loads when it connects
 

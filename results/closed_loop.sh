@@ -40,6 +40,8 @@ row_args() {  # the nav.evaluate arguments of a row
     vit1_240) echo "--run runs/sim --resolution 240 --sim-resolution 320x240" ;;
     vit1_240_integrating) echo "--run runs/sim --resolution 240 --controller integrating --sim-resolution 320x240" ;;
     vit1_240_ground) echo "--run runs/sim --resolution 240 --controller ground --sim-resolution 320x240" ;;
+    vit1_240_ground_distortion) echo "--run runs/sim --resolution 240 --controller ground --distortion --sim-resolution 320x240" ;;
+    vit1_240_ground_domainrand) echo "--run runs/sim --resolution 240 --controller ground --domain-rand --sim-resolution 320x240" ;;
     vit1_240_ground_v010) echo "--run runs/sim --resolution 240 --controller ground --speed 0.1 --max-seconds 300 --sim-resolution 320x240" ;;
     *) return 1 ;;
   esac

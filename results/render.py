@@ -109,16 +109,17 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
         return (0, offset != 0, -offset), "privileged (true pose)" + (f", {offset * 100:+.0f} cm" if offset else "")
     form = (rec.get("controller") or {}).get("form", "proportional")
     speed = rec.get("speed")
-    at = "" if speed is None else f", v {speed:.2f}"
+    at = ("" if speed is None else f", v {speed:.2f}") + (", fisheye camera" if rec.get("distortion") else "") \
+        + (", randomised light and textures" if rec.get("domain_rand") else "")
     if model.startswith("vit-"):
         dtype = rec.get("compute_dtype") or "float32"
         label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
         label += "" if form == "proportional" else f", {form} controller"
-        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0), label + at
+        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0, at), label + at
     rank = next((i for i, prefix in enumerate(DRIVER_ORDER) if model == prefix or model.startswith(prefix + " ")),
                 len(DRIVER_ORDER))
     label = BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
-    return (rank, model, speed or 0), label + at
+    return (rank, model, speed or 0, at), label + at
 
 
 # Within a driver: the training maps, then the held-out ones (nav/evaluate.py SCENES, HELD_OUT), then others.

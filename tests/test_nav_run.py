@@ -46,6 +46,21 @@ def test_folder_source(model_dir, tmp_path):
     assert count == 3
 
 
+def test_ground_form_drives_a_folder_with_its_state(model_dir, tmp_path):
+    """--form ground: the same loop, the controller's state a vector moved at the loop rate; commands logged."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(frames(4)):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    log = tmp_path / "commands.jsonl"
+    code = nav_run.main(["--run", str(model_dir), "--source", str(folder), "--rate", "50", "--commands", str(log),
+                         "--task", "obstacles", "--form", "ground"])
+    assert code == 0
+    commands = [json.loads(line) for line in log.read_text().splitlines()]
+    assert len(commands) == 5 and (commands[-1]["v"], commands[-1]["omega"]) == (0.0, 0.0)
+    assert all(0.0 <= c["v"] <= 0.22 + 1e-6 and np.isfinite(c["omega"]) for c in commands[:4])
+
+
 def test_video_source(model_dir, tmp_path):
     video = tmp_path / "in.mp4"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))

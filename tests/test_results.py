@@ -70,6 +70,22 @@ def test_every_closed_loop_file_is_a_row_and_a_broken_one_is_named(tmp_path, cap
     assert err.count("\n") == 1 and "closed_loop/privileged_elsewhere.json lacks 'runs'" in err, err
 
 
+def test_a_row_names_its_controller_form_speed_and_camera(tmp_path):
+    """Rows that differ only in controller form, speed or camera conditions are told apart in the table."""
+    copy = _copy_results(tmp_path)
+    rec = json.loads(sorted((copy / "closed_loop").glob("vit1_240_bf16_*.json"))[0].read_text())
+    ground = {"controller": {"form": "ground"}}
+    variants = {"ground": ground, "slow": {**ground, "speed": 0.1}, "fisheye": {**ground, "distortion": True}}
+    for name, change in variants.items():
+        (copy / "closed_loop" / f"variant_{name}.json").write_text(json.dumps({**rec, **change}))
+    table = render.closed_loop(copy)
+    assert table.count(", ground controller |") == 1 and table.count(", ground controller, v 0.10 |") == 1
+    assert table.count(", ground controller, fisheye camera |") == 1
+    dt = json.loads(sorted((copy / "closed_loop").glob("dtcore_agent_*.json"))[0].read_text())
+    (copy / "closed_loop" / "variant_dt.json").write_text(json.dumps({**dt, "speed": 0.22}))
+    assert "| dt-core lane follower, agent.yaml, v 0.22 |" in render.closed_loop(copy)
+
+
 def test_blocks_must_match_the_renderers():
     with pytest.raises(render.ResultsError, match="lacks the block <!-- results:parity -->"):
         render.render("no blocks here\n")
