@@ -127,6 +127,20 @@ class SimClient:
         return self._frame_info("sample_pose", seed=int(seed), max_offset=float(max_offset),
                                 max_heading=float(max_heading))
 
+    def sample_approach(self, seed: int, min_before: float = 0.25, max_before: float = 1.2, max_offset: float = 0.3,
+                        max_heading: float = 0.4):
+        """Random pose on a lane min_before..max_before m before a road object, up to max_offset m towards the
+        other lane (the states of a pass) -> (frame, info); SimError on a map without road objects."""
+        return self._frame_info("sample_approach", seed=int(seed), min_before=float(min_before),
+                                max_before=float(max_before), max_offset=float(max_offset),
+                                max_heading=float(max_heading))
+
+    def dress_objects(self, seed: int | None, scale: float = 0.25, tint: float = 0.35) -> list[dict]:
+        """Every object drawn at a random size and colour (render and labels; collisions unchanged), drawn from
+        `seed`; None: the map's own again -> objects."""
+        return self._call("dress_objects", seed=None if seed is None else int(seed), scale=float(scale),
+                          tint=float(tint))[0]["objects"]
+
     def render(self, segment: bool = False) -> np.ndarray:
         return self._call("render", segment=bool(segment))[1]["frame"]
 

@@ -16,6 +16,11 @@ Commands ({"cmd": ..., args}; replies carry "frame" (H, W, 3) uint8 RGB and/or "
               (measured: ground speed 0.70 v m/s, yaw rate 0.44 omega rad/s, + = left)
     set_pose  x, z (metres), angle (rad)                                   -> frame, info
     sample_pose seed, max_offset (m), max_heading (rad)                    -> frame, info
+    sample_approach seed, min_before, max_before (m), max_offset (m, towards the other lane), max_heading
+              (rad): a pose on a lane before a road object (a duckie or duckiebot on a road tile)  -> frame, info
+    dress_objects seed, scale, tint: each object drawn at a random size (factor in [1/(1+scale), 1+scale]) and
+              colour (each channel of the light on it times [1-tint, 1+tint]); render and labels only, the
+              collision boxes stay; seed None undoes it                    -> objects
     labels                                                                 -> labels
     render    segment (bool): the simulator's own segment render (debug)   -> frame
     top_down  width, height (optional; default 800x600)                   -> frame (whole map)
@@ -42,6 +47,26 @@ import protocol  # noqa: E402  (sibling files; the server runs as a script, not 
 from xvfb import start_xvfb, watch_parent  # noqa: E402
 
 MAPS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "maps")
+
+
+def _tinted(render_mesh, tint):
+    """render_mesh with the scene light's diffuse and ambient colour times `tint` (3,) while it draws; the label
+    pass draws with its lights off (sim/labelpass.py), so the labels do not change."""
+
+    def render(segment, enable_leds):
+        from pyglet import gl
+
+        saved = {which: (gl.GLfloat * 4)() for which in (gl.GL_DIFFUSE, gl.GL_AMBIENT)}
+        for which, buf in saved.items():
+            gl.glGetLightfv(gl.GL_LIGHT0, which, buf)
+            gl.glLightfv(gl.GL_LIGHT0, which, (gl.GLfloat * 4)(*(np.array(buf[:3]) * tint), buf[3]))
+        try:
+            render_mesh(segment, enable_leds)
+        finally:
+            for which, buf in saved.items():
+                gl.glLightfv(gl.GL_LIGHT0, which, buf)
+
+    return render
 
 
 class Sim:
@@ -108,6 +133,49 @@ class Sim:
                 return
         raise ValueError("no valid pose found on this map")
 
+    def road_objects(self):
+        """The static objects standing on a drivable tile (what a driver must pass)."""
+        return [o for o in self.env.objects if o.static and self.env._drivable_pos(o.pos)]
+
+    def sample_approach(self, seed, min_before=0.25, max_before=1.2, max_offset=0.3, max_heading=0.4, tries=200):
+        """A pose on a random lane (the object's or the other) `min_before`..`max_before` m before a random road
+        object, up to `max_offset` m towards the other lane (-0.05 the other way) and turned up to
+        `max_heading`: the approaches, lane changes and returns a driver passing it goes through."""
+        from gym_duckietown import simulator as S
+
+        env, rng, objects = self.env, np.random.default_rng(seed), self.road_objects()
+        if not objects:
+            raise ValueError("this map has no road objects to approach")
+        for _ in range(tries):
+            o = objects[rng.integers(len(objects))]
+            point, tangent = env.closest_curve_point(o.pos, rng.uniform(0, 2 * math.pi))
+            if point is None:
+                continue
+            back = point - rng.uniform(min_before, max_before) * tangent  # straight back along that lane
+            heading = math.atan2(-tangent[2], tangent[0])
+            point, tangent = env.closest_curve_point(back, heading)
+            if point is None:
+                continue
+            heading = math.atan2(-tangent[2], tangent[0])
+            pos = point - rng.uniform(-0.05, max_offset) * S.get_right_vec(heading)  # + = left, the other lane
+            angle = heading + rng.uniform(-max_heading, max_heading)
+            if env._valid_pose(pos, angle):
+                self._place(pos[0], pos[2], angle)
+                return
+        raise ValueError("no valid approach pose found on this map")
+
+    def dress_objects(self, seed, scale=0.25, tint=0.35):
+        """Random size and colour per object (render-only), or back to the map's (seed None)."""
+        rng = None if seed is None else np.random.default_rng(seed)
+        for o in self.env.objects:
+            if not hasattr(o, "map_scale"):
+                o.map_scale, o.map_render_mesh = o.scale, o.render_mesh
+            if rng is None:
+                o.scale, o.render_mesh = o.map_scale, o.map_render_mesh
+                continue
+            o.scale = o.map_scale * float(np.exp(rng.uniform(-1, 1) * math.log1p(scale)))
+            o.render_mesh = _tinted(o.map_render_mesh, rng.uniform(1 - tint, 1 + tint, 3))
+
     # ---- observations ------------------------------------------------------------------------------
     def info(self) -> dict:
         from gym_duckietown import simulator as S
@@ -139,7 +207,8 @@ class Sim:
                  "height": float(o.scale * o.max_coords[1]),
                  # the collision box the simulator tests the robot against (x, z corners, m)
                  "corners": [[float(c[0]), float(c[-1])] for c in o.obj_corners],
-                 "static": bool(o.static)} for k, o in enumerate(self.env.objects)]
+                 "static": bool(o.static), "on_road": bool(self.env._drivable_pos(o.pos))}
+                for k, o in enumerate(self.env.objects)]
 
     def meta(self):
         from gym_duckietown import simulator as S
@@ -185,11 +254,14 @@ class Sim:
                     env.render_obs = real_render
             self.done_code = env._compute_done_reward().done_code
             return {"info": self.info()}, ({"frame": obs} if obs is not None else {})
-        if cmd in ("set_pose", "sample_pose"):
+        if cmd in ("set_pose", "sample_pose", "sample_approach"):
             if cmd == "set_pose":
                 self._place(a["x"], a["z"], a["angle"])
-            else:
+            elif cmd == "sample_pose":
                 self.sample_pose(a.get("seed"), a.get("max_offset", 0.05), a.get("max_heading", 0.3))
+            else:
+                self.sample_approach(a.get("seed"), a.get("min_before", 0.25), a.get("max_before", 1.2),
+                                     a.get("max_offset", 0.3), a.get("max_heading", 0.4))
             self.done_code = "in-progress"
             return {"info": self.info()}, {"frame": env.render_obs()}
         if cmd == "labels":
@@ -222,6 +294,9 @@ class Sim:
             if "angle" in a:
                 o.angle = float(a["angle"])
                 o.y_rot = math.degrees(o.angle)
+            return {"objects": self.objects()}, {}
+        if cmd == "dress_objects":
+            self.dress_objects(a.get("seed"), a.get("scale", 0.25), a.get("tint", 0.35))
             return {"objects": self.objects()}, {}
         if cmd == "meta":  # fresh: with domain_rand the camera is re-randomised on every reset
             return {"meta": self.meta()}, {}

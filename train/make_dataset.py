@@ -58,9 +58,12 @@ def main(argv=None) -> int:
     sim.add_argument("--n", type=int, default=100, help="number of frames")
     sim.add_argument("--maps", nargs="+", default=list(sim_dataset.SIM_MAPS))
     sim.add_argument("--resolution", type=int, default=480, help="camera frame height; width is 4/3 of it")
-    sim.add_argument("--poses", choices=("drift", "lane"), default="drift",
+    sim.add_argument("--poses", choices=tuple(sim_dataset.POSE_SPREADS), default="drift",
                      help="drift: half the frames off course (up to 16 cm, 0.7 rad); lane: near the lane centre "
-                          "(8 cm, 0.35 rad; the bundled set)")
+                          "(8 cm, 0.35 rad; the bundled set); hard: half of them before a road object, part way "
+                          "into the other lane (the states of a pass), the rest as drift")
+    sim.add_argument("--dress-objects", action="store_true",
+                     help="every object at a random size and colour per frame (render and labels alike)")
     lm = sub.add_parser("labelme", help="import labelme JSON annotations")
     lm.add_argument("--in", dest="in_dir", required=True, type=Path)
     for p in (sim, lm):
