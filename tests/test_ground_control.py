@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from nav.closedloop import harness, infractions as inf
+from nav.closedloop import harness, incidents, infractions as inf
 from nav.closedloop.dtcore.ground_projection import GroundProjector
 from nav.closedloop.label_driver import LabelPolicy, patch_classes
 from sim import client as simclient
@@ -193,3 +193,10 @@ def test_short_drive_around_a_duckie_without_a_major():
             reason = major.update(k / 30, info, progress.value)
             assert reason in (None, "contact"), (reason, k, info["pos"])
         assert passed and progress.value > 1.0  # it went past the duckie, not stopped before it
+        # the incident recorder's truth is this driver's class map on the same view: perfect perception is
+        # never charged to perception
+        recorder = incidents.Recorder(30.0, sim)
+        _, _, out = policy(frame)
+        recorder.command(out, (0.0, 0.0), 1)
+        recorder.frame(8.0, frame, info)
+        assert (recorder.ring[-1].truth == out["class_map"]).all()

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from nav.closedloop import trajectory_plot
+from nav.closedloop.label_driver import grid_classes
 from vitjax.classes import CLASS_ID, CLASS_NAMES, voc_colormap
 
 WINDOW_S = 2.0
@@ -50,7 +51,7 @@ class Moment:
     t: float
     frame: np.ndarray | None  # (CELL h, CELL w, 3) uint8 RGB
     class_map: np.ndarray | None  # (gh, gw) int: the policy's
-    truth: np.ndarray | None  # (gh, gw) uint8: the simulator's labels on the same grid
+    truth: np.ndarray | None  # (gh, gw) int32: the simulator's labels at the same grid's cell centres
     energies: tuple  # (left, right) or (None, None)
     command: tuple  # (v, omega)
     hold: int
@@ -77,7 +78,7 @@ class Recorder:
         class_map = None if class_map is None else np.asarray(class_map)
         truth = None
         if class_map is not None and self.sim is not None:  # the true labels on the class map's grid
-            truth = cv2.resize(self.sim.labels(), class_map.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            truth = grid_classes(self.sim.labels(), class_map.shape)  # at the patch centres, as trained
         small = None if frame is None else cv2.resize(np.asarray(frame), CELL, interpolation=cv2.INTER_AREA)
         energies = tuple(float(self._out[k]) if k in self._out else None for k in ("left_energy", "right_energy"))
         self.ring.append(Moment(t, small, class_map, truth, energies, self._command, self._hold,

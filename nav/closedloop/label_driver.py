@@ -25,13 +25,17 @@ from vitjax.resolution import check_resolution
 _steer = jax.jit(controller.steer, static_argnums=(2, 3))
 
 
-def patch_classes(labels: np.ndarray, resolution: int, patch: int = 8) -> np.ndarray:
-    """(H, W) label map -> (R/8, R/8) int32: nearest at patch centres of the R x R resize (the training
-    targets' rule; 255 = ignore becomes -1, which the controller counts as nothing)."""
-    n = resolution // patch
-    out = cv2.resize(labels.astype(np.int16), (n, n), interpolation=cv2.INTER_NEAREST_EXACT).astype(np.int32)
+def grid_classes(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) label map -> `shape` (gh, gw) int32: the label at each cell's centre (the training targets' rule,
+    train/datasets/augment.targets; 255 = ignore becomes -1, which the controller counts as nothing)."""
+    out = cv2.resize(labels.astype(np.int16), shape[::-1], interpolation=cv2.INTER_NEAREST_EXACT).astype(np.int32)
     out[out == 255] = -1
     return out
+
+
+def patch_classes(labels: np.ndarray, resolution: int, patch: int = 8) -> np.ndarray:
+    """(H, W) label map -> (R/8, R/8) int32 class map of a perfect segmenter at input resolution R."""
+    return grid_classes(labels, (resolution // patch, resolution // patch))
 
 
 class LabelPolicy:
