@@ -5,7 +5,7 @@
 #   bash results/closed_loop.sh ROW [MAP ...]   # one row on the given maps (default: all four)
 #   bash results/closed_loop.sh yardstick       # rows privileged, privileged_plus007, privileged_minus007
 #   bash results/closed_loop.sh baselines       # rows dtcore_agent, hsv, dtcore (vitjax_loop)
-#   bash results/closed_loop.sh vit             # rows vit1_240_bf16, vit3_240_bf16, vit1_480_bf16 (vitjax_loop)
+#   bash results/closed_loop.sh vit             # rows vit1_240, vit3_240_bf16, vit1_480_bf16 (vitjax_loop)
 #   bash results/closed_loop.sh ground          # rows labels_ground, vit1_240_ground, vit1_240 (the authors'
 #                                               # proportional form, same model), dtcore_agent_v022 (our speed)
 #   INCIDENTS=1 bash results/closed_loop.sh ... # also --incidents $PLOTS/incidents/ROW_MAP (the causes column)
@@ -34,7 +34,6 @@ row_args() {  # the nav.evaluate arguments of a row
     dtcore) echo "--baseline dt-core --latency-frames 1 --sim-resolution 320x240" ;;
     labels_ground) echo "--baseline labels --controller ground --resolution 240 --latency-frames 1 --sim-resolution 320x240" ;;
     hsv) echo "--baseline hsv --resolution 240 --latency-frames 1 --sim-resolution 320x240" ;;
-    vit1_240_bf16) echo "--run runs/sim --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
     vit3_240_bf16) echo "--run runs/cpu --resolution 240 --compute-dtype bfloat16 --sim-resolution 320x240" ;;
     vit1_480_bf16) echo "--run runs/sim --resolution 480 --compute-dtype bfloat16 --sim-resolution 640x480" ;;
     vit1_240) echo "--run runs/sim --resolution 240 --sim-resolution 320x240" ;;
@@ -82,7 +81,7 @@ case "${1:-}" in
   ground)  # our controller form, with perfect perception and with the ViT, beside the authors' form and dt-core
     run_row labels_ground; run_row vit1_240_ground; run_row vit1_240; run_row dtcore_agent_v022 ;;
   vit)  # ViT-1 at 480 renders 640x480 frames and holds each command several frames: vitjax_loop only
-    run_row vit1_240_bf16; run_row vit3_240_bf16; run_row vit1_480_bf16 vitjax_loop ;;
+    run_row vit1_240; run_row vit3_240_bf16; run_row vit1_480_bf16 vitjax_loop ;;
   "") echo "usage: bash results/closed_loop.sh yardstick|baselines|vit|ground|ROW [MAP ...]" >&2; exit 2 ;;
   *) row=$1; shift; run_row "$row" "$@" ;;
 esac
