@@ -115,7 +115,8 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
         dtype = rec.get("compute_dtype") or "float32"
         label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
         label += "" if form == "proportional" else f", {form} controller"
-        return (1, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0, at), label + at
+        rank = DRIVER_ORDER.index("vit-")
+        return (rank, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0, at), label + at
     rank = next((i for i, prefix in enumerate(DRIVER_ORDER) if model == prefix or model.startswith(prefix + " ")),
                 len(DRIVER_ORDER))
     label = BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))

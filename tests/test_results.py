@@ -83,7 +83,11 @@ def test_a_row_names_its_controller_form_speed_and_camera(tmp_path):
     assert table.count(", ground controller, fisheye camera |") == 1
     dt = json.loads(sorted((copy / "closed_loop").glob("dtcore_agent_*.json"))[0].read_text())
     (copy / "closed_loop" / "variant_dt.json").write_text(json.dumps({**dt, "speed": 0.22}))
-    assert "| dt-core lane follower, agent.yaml, v 0.22 |" in render.closed_loop(copy)
+    labels = {**dt, "model": "labels (ground)", "controller": {"form": "ground"}}  # ranked between two kinds
+    (copy / "closed_loop" / "variant_labels.json").write_text(json.dumps(labels))
+    table = render.closed_loop(copy)
+    assert "| dt-core lane follower, agent.yaml, v 0.22 |" in table
+    assert table.index("| simulator labels (perfect perception), ground controller |") < table.index("| ViT-1")
 
 
 def test_blocks_must_match_the_renderers():
