@@ -76,11 +76,12 @@ def test_a_row_names_its_controller_form_speed_and_camera(tmp_path):
     rec = json.loads(sorted((copy / "closed_loop").glob("vit1_240_bf16_*.json"))[0].read_text())
     ground = {"controller": {"form": "ground"}}
     variants = {"ground": ground, "slow": {**ground, "speed": 0.1}, "fisheye": {**ground, "distortion": True}}
+    labels = (", ground controller |", ", ground controller, v 0.10 |", ", ground controller, fisheye camera |")
+    before = [render.closed_loop(copy).count(label) for label in labels]
     for name, change in variants.items():
         (copy / "closed_loop" / f"variant_{name}.json").write_text(json.dumps({**rec, **change}))
     table = render.closed_loop(copy)
-    assert table.count(", ground controller |") == 1 and table.count(", ground controller, v 0.10 |") == 1
-    assert table.count(", ground controller, fisheye camera |") == 1
+    assert [table.count(label) - n for label, n in zip(labels, before)] == [1, 1, 1]  # one new row each
     dt = json.loads(sorted((copy / "closed_loop").glob("dtcore_agent_*.json"))[0].read_text())
     (copy / "closed_loop" / "variant_dt.json").write_text(json.dumps({**dt, "speed": 0.22}))
     labels = {**dt, "model": "labels (ground)", "controller": {"form": "ground"}}  # ranked between two kinds
