@@ -79,7 +79,7 @@ def drive(cm, frames=5, config=GROUND):
 def test_centred_in_the_lane_it_drives_straight_at_full_speed():
     _, out = drive(lane_map())
     assert out["lane_model"][0] == pytest.approx(P.lane_width / 2, abs=0.01)  # yellow 13 cm left
-    assert abs(float(out["omega"])) < 0.1 and float(out["v"]) == pytest.approx(GROUND.v)
+    assert abs(float(out["omega"])) < 0.1 and float(out["v"]) == pytest.approx(GROUND.v, rel=0.01)
     assert not out["passing"] and float(out["obstacle_ahead_m"]) == 1e3
 
 
@@ -99,8 +99,23 @@ def test_speed_law_slows_for_what_cannot_be_passed(distance):
     assert seen == pytest.approx(distance, abs=0.05)
     assert not out["passing"]
     expect = GROUND.v * min(1.0, max(0.0, (seen - P.stop) / (P.slow - P.stop)))
+    expect /= 1 + P.curve_slow * abs(float(out["curvature"]))  # nearly straight: at most 1 % slower
     assert float(out["v"]) == pytest.approx(expect, rel=1e-5)
     assert 0 < float(out["v"]) < GROUND.v
+
+
+def test_slower_in_a_tight_curve():
+    """Lines bending right at 1 / 0.4 m: the commanded path bends right at least as hard, and v drops with it."""
+    x, y = camera.patch_ground_points(G, G, ASPECT)
+    cm = np.zeros((G, G), np.int32)
+    bend = -(x ** 2) / (2 * 0.4)  # the lines' offset from a straight lane: a circle of radius 0.4 m, small-angle
+    cm[np.isfinite(x) & (np.abs(y - (0.1325 + bend)) < 0.02)] = CLASS_ID["yellow-lane"]
+    cm[np.isfinite(x) & (np.abs(y - (-0.1325 + bend)) < 0.025)] = CLASS_ID["white-lane"]
+    _, out = drive(cm)
+    curvature = float(out["curvature"])
+    assert -4.5 < curvature < -2.0
+    assert float(out["v"]) == pytest.approx(GROUND.v / (1 + P.curve_slow * abs(curvature)), rel=1e-5)
+    assert float(out["omega"]) < 0
 
 
 def test_stops_before_a_blocked_lane_and_does_not_spin():
@@ -111,17 +126,50 @@ def test_stops_before_a_blocked_lane_and_does_not_spin():
 def test_passes_on_the_left_when_the_other_lane_is_free():
     phi, out = drive(lane_map(obstacles=[(0.5, 0.0)]), frames=2)
     assert out["passing"] and float(out["omega"]) > 0.5  # towards the other lane
-    assert float(out["v"]) == pytest.approx(GROUND.v)  # nothing in the lane it drives to
+    # nothing in the lane it drives to: the full speed, slowed for the lane change's curvature only
+    assert float(out["v"]) == pytest.approx(GROUND.v / (1 + P.curve_slow * abs(float(out["curvature"]))))
     assert float(phi[3]) == pytest.approx(float(out["obstacle_ahead_m"]) + P.pass_extra, abs=0.01)
     # out of view, the pass goes on for the distance left, then ends
     cm = lane_map()
     for _ in range(5):
         phi, out = _steer(cm, phi, GROUND, ASPECT)
     assert bool(out["passing"])
-    frames = int(float(phi[3]) / (P.speed_gain * GROUND.v * P.period)) + 2
-    for _ in range(frames):
+    left = float(phi[3])  # counted down by the commanded speed (slower while it steers)
+    driven = 0.0
+    while bool(out["passing"]) and driven < 2 * left:
         phi, out = _steer(cm, phi, GROUND, ASPECT)
-    assert not bool(out["passing"])
+        driven += P.speed_gain * float(out["v"]) * P.period
+    assert not bool(out["passing"]) and driven == pytest.approx(left, abs=0.02)
+
+
+def test_the_lane_model_moves_as_far_as_the_command_acted():
+    """No line in view: the lane model is the previous one moved by the previous command over the time it acted
+    (ground_control.with_elapsed): a command held 3 periods turns the lane 3 times as far, and a pass's distance
+    left counts down 3 times as fast."""
+    blank = np.zeros((G, G), np.int32)
+    start = controller.initial_state(GROUND).at[3].set(1.0).at[4].set(GROUND.v).at[5].set(1.0)
+    turned = {}
+    for periods in (1, 3):
+        phi = controller.with_elapsed(start, periods * P.period, GROUND)
+        nxt, out = _steer(blank, phi, GROUND, ASPECT)
+        turned[periods] = float(out["lane_model"][1])  # the lane's slope: minus the yaw turned
+        driven = P.speed_gain * GROUND.v * periods * P.period
+        assert float(nxt[3]) == pytest.approx(1.0 - driven, abs=1e-5)
+        assert float(nxt[6]) == pytest.approx(P.period)  # the next frame: one period, unless told
+    # the prior's pull towards (0 slope) is the same for both: the turn is what differs
+    assert turned[1] < 0 and turned[3] == pytest.approx(3 * turned[1], rel=0.02)
+    authors = controller.ControllerConfig(task="lane", form="integrating")
+    assert float(controller.with_elapsed(controller.initial_state(authors), 0.1, authors)) == 0.0
+
+
+def test_lane_following_reads_the_lines_only():
+    """Task "lane": a duckie that the obstacles task passes, or one it stops for, changes nothing."""
+    lane = controller.ControllerConfig(task="lane", form="ground")
+    for obstacles in ([(0.45, 0.0)], [(0.2, 0.0), (0.25, 0.265)]):
+        _, with_duck = drive(lane_map(obstacles=obstacles), frames=2, config=lane)
+        _, without = drive(lane_map(), frames=2, config=lane)
+        assert not with_duck["passing"] and float(with_duck["obstacle_ahead_m"]) == 1e3
+        assert float(with_duck["v"]) == pytest.approx(float(without["v"]), rel=1e-3)
 
 
 def test_hand_still_stops_the_ground_form():

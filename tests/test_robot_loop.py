@@ -57,6 +57,34 @@ def test_drives_and_ends_with_a_stop():
     assert stats["frames"] == 3 and stats["reason"] == "end of input" and len(stats["latencies_s"]) == 3
 
 
+class Timed:
+    """A policy whose state moves with time: it records each `held` (how long its last command acted)."""
+
+    def __init__(self, slow_s=0.0):
+        self.held_s, self.slow_s = [], slow_s
+
+    def held(self, seconds):
+        self.held_s.append(seconds)
+
+    def __call__(self, f):
+        time.sleep(self.slow_s)
+        return forward(f)
+
+
+def test_a_timed_policy_hears_how_long_each_command_acted():
+    """The time from the frame of its last command to this frame: one period at the loop rate, a model slower
+    than the period: its compute time; after a stop nothing (the wheels were stopped, not driven by it)."""
+    wheels = Wheels()
+    fast, slow = Timed(), Timed(slow_s=3 / RATE)
+    robot_loop.run_loop(Script([frame()] * 4), wheels, fast, rate_hz=RATE)
+    assert len(fast.held_s) == 3 and all(0.5 / RATE < s < 2.0 / RATE for s in fast.held_s)
+    robot_loop.run_loop(Script([frame()] * 3), wheels, slow, rate_hz=RATE)
+    assert len(slow.held_s) == 2 and all(2.9 / RATE < s < 5 / RATE for s in slow.held_s)
+    stalled = Timed()
+    robot_loop.run_loop(Script([frame(), None, frame(), frame()]), wheels, stalled, rate_hz=RATE)
+    assert len(stalled.held_s) == 1  # only the frame after a driven one
+
+
 def test_lost_camera_stops_within_one_period():
     wheels, logs = Wheels(), []
     stats = robot_loop.run_loop(Script([frame(), None, None, frame()]), wheels, forward, rate_hz=RATE, log=logs.append)

@@ -115,6 +115,14 @@ def initial_state(config: ControllerConfig | None = None):
     return jnp.zeros((), jnp.float32)
 
 
+def with_elapsed(phi, seconds: float, config: ControllerConfig):
+    """phi told that the previous command acted `seconds` before the next frame: the ground form moves its lane
+    model that far (ground_control.with_elapsed); the authors' forms count frames, not time (phi unchanged)."""
+    if config.form == "ground":
+        return ground_control.with_elapsed(phi, seconds)
+    return phi
+
+
 def steer(class_map, phi, config: ControllerConfig, aspect: float = DEFAULT_ASPECT):
     """(phi_next, out) for one frame. class_map (gh, gw) int; phi as `initial_state(config)` (used by the
     integrating and ground forms, passed through by the proportional one); aspect: the camera frame's width /
@@ -126,7 +134,8 @@ def steer(class_map, phi, config: ControllerConfig, aspect: float = DEFAULT_ASPE
     hand_pixels = jnp.sum(class_map == CLASS_ID["hand"]) * pixels_per_cell
     hand = hand_pixels > config.hand_stop_pixels
     if config.form == "ground":
-        phi_next, out = ground_control.step(class_map, phi, config.ground, config.v, config.omega_max, aspect)
+        phi_next, out = ground_control.step(class_map, phi, config.ground, config.v, config.omega_max, aspect,
+                                            objects=config.task == "obstacles")  # lane following: lines only
         out["v"] = jnp.where(hand, 0.0, out["v"]).astype(jnp.float32)
         out["omega"] = jnp.where(hand, 0.0, out["omega"]).astype(jnp.float32)
         out["hand_pixels"] = hand_pixels

@@ -18,7 +18,8 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    down-weights patches far off the first), pulled towards the previous frame's model moved by the previous
    command (`prior` patches' worth, its x^2 term fading by `curvature_fade`): the filter across frames, which
    also carries the model through frames with no line in view.
-3. Obstacles: the bottom patch of each column of a duckie or duckiebot is where it stands. The nearest one within
+3. Obstacles (task "obstacles" only; lane following reads the lines only, as the authors' lane masks do, so
+   that a yellow dash the segmenter calls a duck neither stops the robot nor starts a pass): the bottom patch of each column of a duckie or duckiebot is where it stands. The nearest one within
    `corridor` of our lane's centre is `ahead`, of the other lane's `other` (beyond the band the lane is taken
    to go on straight). Signs stand beside the road: they are never passed, they only slow the robot.
 4. Passing: when `ahead` is nearer than `pass_trigger`, the other lane is free `pass_clear` beyond it and the
@@ -26,8 +27,9 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    extrapolated), the target becomes the other lane until the robot has driven `pass_extra` past the object
    (the distance left is state, counted down by the commanded speed). A pass into something nearer than what
    it passes is called off.
-5. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) for the nearest object d in the lane being
-   driven: it slows for what is near and stops for what cannot be passed (and does not turn while stopped).
+5. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) / (1 + curve_slow |curvature|) for the nearest
+   object d in the lane being driven and the path curvature steered: it slows for what is near, stops for what
+   cannot be passed (and does not turn while stopped), and slows in tight curves.
 6. Steering, law "tracking" (the default; nav/closedloop/privileged.py's law on the true pose, Kanayama et al.):
    yaw rate = u (kappa + k_y e + k_h sin(heading error)) with e the target lane centre's offset at the axle
    (clipped to `max_offset`, so a lane change runs at a bounded angle), kappa the model's curvature `preview`
@@ -36,7 +38,9 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
 
 The parameters were tuned on the training maps with perfect perception (nav.evaluate --baseline labels) and
 frozen before any held-out map or random layout was driven; every results JSON records them.
-phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev].
+phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s]: elapsed_s is the time from the previous
+frame to this one, driven under the previous command: `period` unless the caller says otherwise (`with_elapsed`: a
+loop whose model takes longer than a period holds each command several periods, and the lane model must move that far).
 """
 from __future__ import annotations
 
@@ -53,7 +57,7 @@ from vitjax.classes import CLASS_ID
 SIM_SPEED_GAIN = 0.699
 SIM_YAW_GAIN = 0.4455
 ROAD_OBSTACLES = ("duckiebot", "duck")  # passed in the other lane; a "sign" only slows the robot
-STATE = 6  # a, b, c, pass_left_m, v_prev, omega_prev
+STATE = 7  # a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +75,7 @@ class GroundParams:
     far: float = 0.32
     prior: float = 1.0  # weight of the previous frame's lane model, in patches
     robust: float = 0.1  # m: residual scale of the second, down-weighting pass
-    curvature_fade: float = 0.9  # per frame, of the previous model's x^2 term in the prior
+    curvature_fade: float = 0.9  # per period, of the previous model's x^2 term in the prior
     law: str = "tracking"  # "pursuit" (of the centre `lookahead` ahead) or "tracking" (Kanayama's, k_y, k_h)
     lookahead: float = 0.22  # m: pure pursuit's target distance
     k_y: float = 60.0  # 1/m^2: tracking, lateral gain (nav/closedloop/privileged.py's)
@@ -86,6 +90,7 @@ class GroundParams:
     pass_extra: float = 0.45  # m: stay in the other lane this far past the object's near edge
     pass_max_slope: float = 0.35  # start a pass only with the lane within atan(0.35) = 19 degrees of the heading
     pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read
+    curve_slow: float = 0.1  # m: v is divided by 1 + curve_slow * |the commanded path curvature (1/m)|
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -99,16 +104,23 @@ class GroundParams:
 
 def initial_state(p: GroundParams):
     """The robot centred in its lane, heading along it, not passing, at rest."""
-    return jnp.asarray([p.lane_width / 2, 0, 0, 0, 0, 0], jnp.float32)
+    return jnp.asarray([p.lane_width / 2, 0, 0, 0, 0, 0, p.period], jnp.float32)
+
+
+def with_elapsed(phi, seconds):
+    """phi with the time from the previous frame to the next one set to `seconds` (the harness: frames held /
+    frame rate; the robot loop: the measured time between the two frames)."""
+    return jnp.asarray(phi, jnp.float32).at[6].set(seconds)
 
 
 def _predicted(phi, p: GroundParams):
-    """The previous lane model moved into this frame by the previous command (small-angle motion)."""
+    """The previous lane model moved into this frame by the previous command over its elapsed time
+    (small-angle motion)."""
     a, b, c = phi[0], phi[1], phi[2]
-    ds = p.speed_gain * phi[4] * p.period  # m driven
-    dth = p.yaw_gain * phi[5] * p.period  # rad turned (left +)
+    ds = p.speed_gain * phi[4] * phi[6]  # m driven
+    dth = p.yaw_gain * phi[5] * phi[6]  # rad turned (left +)
     # the x^2 term is weakly seen over the band: without lines bending it, it fades (roads are mostly straight)
-    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c * p.curvature_fade]), ds
+    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c * p.curvature_fade ** (phi[6] / p.period)]), ds
 
 
 def _fit(x, y, offset, weight, prior_model, p: GroundParams):
@@ -149,8 +161,10 @@ def _nearest(bx, by, on_obstacle, centre_offset, model, p: GroundParams):
     return jnp.min(jnp.where(inside, bx, 1e3))
 
 
-def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect: float):
-    """(phi_next, out) for one (g, g) class map of a camera frame of width / height `aspect`."""
+def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect: float, objects: bool = True):
+    """(phi_next, out) for one (g, g) class map of a camera frame of width / height `aspect`. objects=False (lane
+    following, whose masks ignore objects in the authors' forms too) reads the lines only: a yellow dash the
+    segmenter calls a duck must not stop the robot (stopped, it sees the same frame for ever) or start a pass."""
     gh, gw = class_map.shape[-2:]
     cx, cy = camera.patch_ground_points(gh, gw, aspect, p.camera())  # (g, g) patch centres
     bx, by = camera.patch_ground_points(gh, gw, aspect, p.camera(), row_offset=1.0)  # (g, g) bottom edges
@@ -174,10 +188,10 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     half = p.lane_width / 2  # near the robot the lane runs nearly along x
     # what stands in a lane (duckies, duckiebots) is passed; a sign stands beside the road, where an
     # extrapolated lane can seem to run before a curve: it only slows the robot down
-    road = _standing(class_map, ROAD_OBSTACLES, ok_bottom)
+    road = _standing(class_map, ROAD_OBSTACLES, ok_bottom) & objects
     ahead = _nearest(bx, by, road, -half, model, p)
     other = _nearest(bx, by, road, half, model, p)
-    signs = _standing(class_map, ("sign",), ok_bottom)
+    signs = _standing(class_map, ("sign",), ok_bottom) & objects
     sign_ahead = _nearest(bx, by, signs, -half, model, p)
     sign_other = _nearest(bx, by, signs, half, model, p)
 
@@ -188,11 +202,10 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     pass_left = jnp.maximum(phi[3] - ds, jnp.where(trigger, ahead + p.pass_extra, 0.0))
     # a pass into something nearer than what it passes is called off: back to our lane (or stop before both)
     pass_left = jnp.where((other < ahead) & (other < p.slow), 0.0, pass_left)
-    passing = pass_left > 0
-    d_path = jnp.minimum(jnp.where(passing, other, ahead), jnp.where(passing, sign_other, sign_ahead))
-    v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0)
+    in_pass = pass_left > 0
+    d_path = jnp.minimum(jnp.where(in_pass, other, ahead), jnp.where(in_pass, sign_other, sign_ahead))
 
-    side = jnp.where(passing, 1.0, -1.0)  # the target lane's centre: half a lane left or right of the yellow
+    side = jnp.where(in_pass, 1.0, -1.0)  # the target lane's centre: half a lane left or right of the yellow
     if p.law == "pursuit":
         la = p.lookahead
         y_target = _centre(model, la, side * half)
@@ -203,14 +216,16 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         kappa = 2 * model[2] / (1.0 + slope * slope) ** 1.5
         offset = jnp.clip(y_target, -p.max_offset, p.max_offset)  # a lane change at a bounded angle
         curvature = kappa + p.k_y * offset + p.k_h * jnp.sin(jnp.arctan(model[1]))
+    # slower where the path bends hard (tight curves, recoveries): a held command turns the robot less far off
+    v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0) / (1.0 + p.curve_slow * jnp.abs(curvature))
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
     omega = jnp.where(v > 0, omega, 0.0)  # stopped: do not spin in place
 
     lines = (yellow | white).reshape(gh, gw).astype(jnp.float32)
     left = lines * (cy.reshape(gh, gw) > 0)
     right = lines * (cy.reshape(gh, gw) <= 0)
-    phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega])]).astype(jnp.float32)
+    phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega, jnp.float32(p.period)])]).astype(jnp.float32)
     out = {"left": left, "right": right, "left_energy": jnp.sum(left), "right_energy": jnp.sum(right),
-           "steer": y_target, "v": v, "omega": omega, "lane_model": model, "obstacle_ahead_m": ahead,
-           "obstacle_other_m": other, "passing": passing}
+           "steer": y_target, "curvature": curvature, "v": v, "omega": omega, "lane_model": model, "obstacle_ahead_m": ahead,
+           "obstacle_other_m": other, "passing": in_pass}
     return phi_next, out

@@ -68,6 +68,12 @@ def initial_state(pilot: Pilot | None = None):
     return controller.initial_state(None if pilot is None else pilot.config.controller)
 
 
+def with_elapsed(pilot: Pilot, phi, seconds: float):
+    """phi with the time the previous command has acted before the next frame (controller.with_elapsed): a loop
+    that holds a command longer than a period says so here before its next `step`."""
+    return controller.with_elapsed(phi, seconds, pilot.config.controller)
+
+
 def frame_problem(frame) -> str | None:
     """Why `frame` is not what a camera gives, (H, W, 3) uint8 RGB; None if it is. Reads only shape and dtype."""
     shape = getattr(frame, "shape", None)

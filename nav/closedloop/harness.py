@@ -50,9 +50,10 @@ def drive(sim, policy, track, direction, laps, scene="lane", frame_rate=30.0, la
     episode.start()
     while episode.running:
         command, hold = episode.command()
-        for _ in range(hold):
+        for held in range(1, hold + 1):
             if episode.step(command):  # a major (the robot was put back) or the last lap done
                 break
+        episode.held(held / frame_rate)
     return episode.finish()
 
 
@@ -132,6 +133,11 @@ class Episode:
         if self.recorder is not None:
             self.recorder.command(out, command, hold)
         return command, hold
+
+    def held(self, seconds: float) -> None:
+        """Tell a policy whose state moves with time (nav/robot/policy.py: `held`) how long its command acted."""
+        if hasattr(self.policy, "held"):
+            self.policy.held(seconds)
 
     def step(self, command) -> bool:
         """One simulator frame under `command`, checked. True: stop holding it (a major put the robot back, or

@@ -51,6 +51,9 @@ class LabelPolicy:
     def reset(self) -> None:
         self.phi = controller.initial_state(self.config)
 
+    def held(self, seconds: float) -> None:
+        self.phi = controller.with_elapsed(self.phi, seconds, self.config)
+
     def __call__(self, frame: np.ndarray):
         cmap = patch_classes(self.sim.labels(), self.resolution)
         aspect = frame.shape[1] / frame.shape[0]

@@ -49,9 +49,12 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
         previous = {}
     next_tick = time.monotonic()
 
+    driven_at = None  # when the frame of the policy's last command came (None: since then the wheels were stopped)
+
     def stop(reason):
-        nonlocal stopped_for
+        nonlocal stopped_for, driven_at
         wheels.send(0.0, 0.0)
+        driven_at = None
         stats["stops"][reason.split(":")[0]] = stats["stops"].get(reason.split(":")[0], 0) + 1
         if reason != stopped_for:  # say it once per fault, not every tick
             log(f"stop: {reason}")
@@ -71,6 +74,8 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
                 stop(f"bad frame: {problem}")
                 continue
             expected_shape = frame.shape
+            if driven_at is not None and hasattr(policy, "held"):  # a state that moves with time: how long
+                policy.held(t0 - driven_at)  # the robot moved (under the last command, mostly) since that frame
             try:
                 v, omega, out = policy(frame)
             except Exception as e:  # a model failure must stop the wheels, not the process
@@ -81,6 +86,7 @@ def run_loop(source, wheels, policy, *, rate_hz: float = 15.0, max_frames: int |
                 continue
             stats["latencies_s"].append(time.monotonic() - t0)  # frame in -> command ready
             wheels.send(v, omega)
+            driven_at = t0
             stats["frames"] += 1
             if stopped_for is not None:
                 log("driving again")

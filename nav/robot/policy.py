@@ -3,11 +3,14 @@
     policy = vit_policy(vitjax.load("runs/cpu"), task="lane", resolution=240)
     v, omega, out = policy(frame)          # frame (H, W, 3) uint8 RGB; out: class map, masks, energies
     policy.reset()                         # new episode: controller state back to 0
+    policy.held(0.067)                     # optional: the next frame comes 0.067 s after the last one
 
 Every driver (the robot loop, closed-loop evaluation, the HSV baseline) speaks this interface, so the same
 harness runs any of them. v is m/s, omega rad/s, positive omega turns left (Duckietown). A driver that reads
 its pose rather than the camera (the harness's privileged yardstick) sets `reads_camera = False`, and the
-closed-loop harness then steps the simulator without rendering frames (it passes None).
+closed-loop harness then steps the simulator without rendering frames (it passes None). A driver whose state
+moves with time has `held(seconds)`; the harness and the robot loop call it, when it exists, before each frame with
+the time since the previous one, driven under its last command (a slow model's command acts several periods).
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ class VitPolicy:
 
     def reset(self) -> None:
         self.phi = nav.initial_state(self.pilot)
+
+    def held(self, seconds: float) -> None:
+        self.phi = nav.with_elapsed(self.pilot, self.phi, seconds)
 
     def __call__(self, frame: np.ndarray):
         self.phi, out = nav.step(self.pilot, frame, self.phi)
