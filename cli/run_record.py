@@ -41,9 +41,15 @@ def commit() -> str | None:
     return _git("rev-parse", "HEAD")
 
 
+# What a measuring script writes as it goes (results/closed_loop.sh: one JSON per row, then the README re-rendered):
+# a row measured after another one has been written is still measured with the commit's code.
+OUTPUTS = (":(exclude,glob)results/**/*.json", ":(exclude)README.md")
+
+
 def dirty() -> bool | None:
-    """Whether tracked files differ from HEAD (the numbers then come from code that no commit holds)."""
-    status = _git("status", "--porcelain", "--untracked-files=no")
+    """Whether tracked files other than results JSONs and the README differ from HEAD (the numbers then come from
+    code that no commit holds)."""
+    status = _git("status", "--porcelain", "--untracked-files=no", "--", ".", *OUTPUTS)
     return None if status is None else bool(status)
 
 

@@ -114,6 +114,22 @@ def test_delay_applies_each_command_one_compute_time_late():
     assert [w for _, w in late.commands] == [0, 0, 1, 1, 2, 2]  # and, with --delay, after its compute
 
 
+def test_a_timed_policy_hears_how_long_each_command_was_held():
+    """A policy with `held` (its state moves with time) is told frames held / frame rate after each command."""
+    class Timed(Counter):
+        def __init__(self):
+            super().__init__()
+            self.held_s = []
+
+        def held(self, seconds):
+            self.held_s.append(seconds)
+
+    track = ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml")
+    policy = Timed()
+    ev.drive(RecordingSim(), policy, track, +1, 1, max_seconds=9 / 30, latency_frames=3)
+    assert policy.held_s == pytest.approx([3 / 30] * 3)
+
+
 def test_a_robot_that_never_moves_is_stuck():
     track = ev.inf.Track.from_map(f"{ev.MAPS_DIR}/vitjax_loop.yaml")
     run = ev.drive(RecordingSim(), Counter(), track, -1, 1, max_seconds=10.0)
