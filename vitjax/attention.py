@@ -25,6 +25,9 @@ import jax
 import jax.numpy as jnp
 
 from vitjax import matmul
+from vitjax.kernels import attention_ffi
+
+FUSED_BACKWARD_CHUNK = 256  # query rows per block of the fused kernel's JAX backward
 
 
 def _heads_first(x):
@@ -130,6 +133,37 @@ def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
 _chunked.defvjp(_chunked_fwd, _chunked_bwd)
 
 
+@jax.custom_vjp
+def _fused(qh, kh, vh):
+    return attention_ffi.forward(qh, kh, vh)[0]
+
+
+def _fused_fwd(qh, kh, vh):
+    out, lse = attention_ffi.forward(qh, kh, vh)
+    return out, (qh, kh, vh, out, lse)
+
+
+def _fused_bwd(residuals, d_out):
+    return _chunked_bwd(FUSED_BACKWARD_CHUNK, None, None, residuals, d_out)
+
+
+_fused.defvjp(_fused_fwd, _fused_bwd)
+
+
+def fused_attention(q, k, v):
+    """The C++ kernel's attention (vitjax/kernels/attention_cpu.cc, float32, CPU), equal to `dense_attention` row
+    by row within float32 rounding; its gradient is the chunked path's flash backward. q, k, v: (B, N, H, Dh)."""
+    qh = _heads_first(q) * q.shape[-1] ** -0.5
+    return _heads_first(_fused(qh, _heads_first(k), _heads_first(v)))
+
+
+def fused_applies(q, dtype) -> bool:
+    """Whether `fused_attention` can run this call: float32 inputs and matmuls, a head_dim the kernel takes, and
+    the kernel built here (otherwise the JAX attention runs)."""
+    return (dtype is None and q.dtype == jnp.float32 and q.shape[-1] % 16 == 0 and q.shape[-1] <= 256
+            and attention_ffi.available())
+
+
 def chunked_attention(q, k, v, *, chunk: int, precision=None, dtype=None):
     """Query-chunked attention, equal to `dense_attention` row by row. q, k, v: (B, N, H, Dh)."""
     qh = _heads_first(q) * q.shape[-1] ** -0.5
@@ -137,10 +171,12 @@ def chunked_attention(q, k, v, *, chunk: int, precision=None, dtype=None):
 
 
 def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | None = None, precision=None,
-                         dtype=None):
-    """The attention every block uses: chunked (memory-efficient, with the fast gradient) unless probabilities
-    are asked for or `chunk` is None; a sequence of at most `chunk` tokens is a single block. See
-    `dense_attention` for shapes."""
+                         dtype=None, impl: str = "jax"):
+    """The attention every block uses: with impl="ffi" the C++ kernel where it applies (`fused_applies`), else
+    chunked (memory-efficient, with the fast gradient) unless probabilities are asked for or `chunk` is None; a
+    sequence of at most `chunk` tokens is a single block. See `dense_attention` for shapes."""
+    if impl == "ffi" and not return_probs and fused_applies(q, dtype):
+        return fused_attention(q, k, v), None
     if chunk and not return_probs:
         return chunked_attention(q, k, v, chunk=chunk, precision=precision, dtype=dtype), None
     return dense_attention(q, k, v, return_probs=return_probs, precision=precision, dtype=dtype)

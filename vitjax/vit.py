@@ -129,7 +129,7 @@ class Attention(nn.Module):
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # each (B, N, heads, head_dim)
         out, probs = attention_lib.multi_head_attention(
             q, k, v, return_probs=keep_attention == "full", chunk=ex.attention_chunk, precision=ex.precision,
-            dtype=ex.compute_dtype,
+            dtype=ex.compute_dtype, impl=ex.attention,
         )
         if keep_attention == "cls":  # only the CLS query's row, recomputed: (B, heads, 1 + N), no (N, N) matrix
             _, cls_probs = attention_lib.dense_attention(q[:, :1], k, v, return_probs=True, precision=ex.precision,

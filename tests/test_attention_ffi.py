@@ -1,0 +1,125 @@
+"""The fused C++ attention kernel (vitjax/kernels/attention_cpu.cc through jax.ffi) against the JAX attention:
+values at the token counts of 240, 480 and 960 inputs and odd ones, with and without the thread pool, gradients
+through its custom_vjp, a whole ViT with Execution(attention="ffi"), and the fallback when nothing can build it.
+
+Run from the repo root:  .venv/bin/python -m pytest -q tests/test_attention_ffi.py
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vitjax import attention, execution, heads, segmenter, vit
+from vitjax.kernels import attention_ffi, build
+
+pytestmark = pytest.mark.skipif(not attention_ffi.available(), reason=attention_ffi.status())
+fused = jax.jit(attention.fused_attention)
+
+
+def qkv(n, b=1, h=6, d=64, seed=0, scale=1.0):
+    rng = np.random.default_rng(seed)
+    return tuple(jnp.asarray(scale * rng.standard_normal((b, n, h, d)), jnp.float32) for _ in range(3))
+
+
+def dense64(q, k, v):
+    """The float64 reference, computed in numpy."""
+    q, k, v = (np.asarray(x, np.float64) for x in (q, k, v))
+    s = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(q.shape[-1])
+    p = np.exp(s - s.max(-1, keepdims=True))
+    return np.einsum("bhqk,bkhd->bqhd", p / p.sum(-1, keepdims=True), v)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 16, 17, 47, 49, 129, 901, 3601])
+def test_matches_the_jax_attention_at_every_token_count(n):
+    """901 / 3601 tokens: 240 / 480 inputs; the rest cover the kernel's tails (6-row tiles, 16-key vectors,
+    128-key blocks, 48-row work items). Both are within float32 rounding of float64."""
+    q, k, v = qkv(n, seed=n, scale=2.0)
+    ref = dense64(q, k, v)
+    ours, theirs = np.asarray(fused(q, k, v)), np.asarray(attention.dense_attention(q, k, v, return_probs=False)[0])
+    scale = np.abs(ref).max()
+    assert np.abs(ours - ref).max() <= 1e-5 * scale
+    assert np.abs(ours - ref).max() <= 4 * np.abs(theirs - ref).max() + 1e-6 * scale
+
+
+def test_matches_at_960():
+    """14,401 tokens (a 960 input), one head: the chunked JAX attention as the reference."""
+    q, k, v = qkv(14401, h=1, seed=3)
+    ref = attention.chunked_attention(q, k, v, chunk=256)
+    assert np.abs(np.asarray(fused(q, k, v)) - np.asarray(ref)).max() <= 1e-5 * np.abs(np.asarray(ref)).max()
+
+
+def test_batched_and_large_scores_stay_finite():
+    """Two images at once (heads of both in one call), and scores of several hundred (the online softmax's
+    rescaling path): equal to float64, no overflow."""
+    q, k, v = qkv(300, b=2, seed=1, scale=4.0)
+    ours = np.asarray(fused(q, k, v))
+    assert np.isfinite(ours).all() and np.abs(ours - dense64(q, k, v)).max() <= 1e-5 * np.abs(ours).max()
+
+
+def test_gradients_equal_autodiff_of_the_dense_attention():
+    q, k, v = qkv(130, b=1, h=2, seed=2)
+    w = jnp.asarray(np.random.default_rng(9).standard_normal(q.shape), jnp.float32)
+    loss = lambda f: (lambda *a: jnp.sum(f(*a) * w))
+    ours = jax.grad(loss(attention.fused_attention), argnums=(0, 1, 2))(q, k, v)
+    ref = jax.grad(loss(lambda *a: attention.dense_attention(*a, return_probs=False)[0]), argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(ours, ref):
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-4 * np.abs(np.asarray(b)).max()
+
+
+def test_vmap_adds_a_batch_of_heads():
+    q, k, v = qkv(40, b=1, seed=4)
+    stacked = tuple(jnp.stack([x, 2 * x]) for x in (q, k, v))
+    ours = jax.vmap(attention.fused_attention)(*stacked)
+    for i in range(2):
+        ref = attention.dense_attention(*(x[i] for x in stacked), return_probs=False)[0]
+        assert np.abs(np.asarray(ours[i]) - np.asarray(ref)).max() <= 1e-5 * np.abs(np.asarray(ref)).max()
+
+
+def test_a_vit_with_the_kernel_equals_the_jax_one():
+    cfg = segmenter.SegmenterConfig(vit.ViTConfig(depth=2), heads.HeadConfig("linear", 7))
+    key = jax.random.key(0)
+    params = {"backbone": vit.init(key, cfg.backbone), "head": heads.init(jax.random.fold_in(key, 1), cfg.head)}
+    images = jax.random.normal(jax.random.key(1), (1, 120, 120, 3))
+    ffi = segmenter.log_probs(params, images, cfg, execution=execution.Execution(attention="ffi"))
+    ref = segmenter.log_probs(params, images, cfg, execution=execution.Execution())
+    assert np.abs(np.asarray(ffi) - np.asarray(ref)).max() <= 1e-4 * np.abs(np.asarray(ref)).max()
+
+
+def test_without_the_thread_pool_it_is_the_same():
+    """XLA's intra-op pool of one thread: the calling thread does every work item."""
+    code = ("import numpy as np, jax, jax.numpy as jnp; from vitjax import attention; "
+            "r = np.random.default_rng(5); q, k, v = (jnp.asarray(r.standard_normal((1, 333, 6, 64)), jnp.float32) "
+            "for _ in range(3)); a = attention.fused_attention(q, k, v); "
+            "b = attention.dense_attention(q, k, v, return_probs=False)[0]; "
+            "print(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))))")
+    env = dict(os.environ, XLA_FLAGS="--xla_cpu_multi_thread_eigen=false")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-500:]
+    assert float(done.stdout.split()[-1]) <= 1e-5
+
+
+def test_no_compiler_falls_back_to_the_jax_attention_and_says_so(tmp_path):
+    code = ("from vitjax.kernels import attention_ffi; from vitjax import attention, execution; import jax.numpy as jnp; "
+            "q = jnp.ones((1, 9, 6, 64)); print(attention_ffi.available()); print(attention_ffi.status()); "
+            "print(attention.multi_head_attention(q, q, q, chunk=256, impl='ffi')[0].shape)")
+    env = dict(os.environ, CXX="", VITJAX_KERNEL_CACHE=str(tmp_path))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-500:]
+    assert done.stdout.splitlines() == [
+        "False", "attention_cpu: JAX fallback (no C++ compiler found (set CXX or install g++))", "(1, 9, 6, 64)"]
+    assert not list(tmp_path.iterdir())  # nothing half-built left behind
+
+
+def test_the_build_is_cached_by_source_and_cpu(tmp_path, monkeypatch):
+    monkeypatch.setenv("VITJAX_KERNEL_CACHE", str(tmp_path))
+    a = build.library_path("attention_cpu", "g++")
+    assert a.parent == tmp_path and a.name.startswith("attention_cpu-") and a.suffix == ".so"
+    assert build.library_path("attention_cpu", "clang++") != a  # another compiler, another build
+    monkeypatch.setattr(build, "cpu_flags", lambda: "fpu sse avx2")
+    assert build.library_path("attention_cpu", "g++") != a  # another CPU, another build
