@@ -160,7 +160,7 @@ def fused_attention(q, k, v):
 def fused_applies(q, dtype) -> bool:
     """Whether `fused_attention` can run this call: float32 inputs and matmuls, a head_dim the kernel takes, and
     the kernel built here (otherwise the JAX attention runs)."""
-    return (dtype is None and q.dtype == jnp.float32 and q.shape[-1] % 16 == 0 and q.shape[-1] <= 256
+    return (dtype is None and q.dtype == jnp.float32 and q.shape[-1] % 16 == 0 and q.shape[-1] <= 128
             and attention_ffi.available())
 
 

@@ -33,7 +33,7 @@ typedef int32_t v8i __attribute__((vector_size(32)));
 constexpr int kRows = 6;        // query rows per micro-tile: 12 accumulators of the score tile, 2 vectors wide
 constexpr int kKeyBlock = 128;  // keys per online-softmax step
 constexpr int kQueryBlock = 48; // query rows per work item (8 micro-tiles)
-constexpr int kMaxHeadDim = 256;
+constexpr int kMaxHeadDim = 128;  // ViT-S: 64
 
 inline v8 load(const float* p) { return *reinterpret_cast<const v8u*>(p); }
 inline void store(float* p, v8 x) { *reinterpret_cast<v8u*>(p) = x; }
@@ -119,48 +119,67 @@ void value_tile(const float* p, const float* v, int64_t d_model, int nk, float* 
   }
 }
 
-// One micro-tile of R query rows against all keys: out rows and their log-sum-exp.
+// Online-softmax state of a work item's query rows: running max, running sum, unnormalised output.
+struct RowState {
+  float m[kQueryBlock], l[kQueryBlock];
+  alignas(32) float acc[kQueryBlock * kMaxHeadDim];
+};
+
+// One key block for R query rows (from row `r0` of the item): scores, softmax update, value accumulation.
 template <int R>
-void attend_rows(const float* q, const float* kt, const float* v, int64_t n, int64_t d_model, float* out,
-                 float* lse) {
+void attend_block(const float* q, const float* kt, int64_t n_pad, const float* v, int64_t d_model, int nk,
+                  RowState& st, int r0) {
   alignas(32) float scores[R * kKeyBlock];
-  alignas(32) float acc[R * kMaxHeadDim] = {};
-  float m[R], l[R];
-  for (int r = 0; r < R; ++r) m[r] = -INFINITY, l[r] = 0.0f;
-  for (int64_t k0 = 0; k0 < n; k0 += kKeyBlock) {
-    const int nk = static_cast<int>(std::min<int64_t>(kKeyBlock, n - k0));
-    const int nk16 = (nk + 15) / 16 * 16;  // kt is padded to a multiple of 16 keys with -inf scores masked below
-    score_tile<R>(q, d_model, kt + k0, (n + 15) / 16 * 16, nk16, scores);
-    for (int r = 0; r < R; ++r) {
-      float* s = scores + r * kKeyBlock;
-      for (int j = nk; j < nk16; ++j) s[j] = -INFINITY;
-      v8 mx = splat(-INFINITY);
-      for (int j = 0; j < nk16; j += 8) mx = mx > load(s + j) ? mx : load(s + j);
-      const float m_new = std::max(m[r], hmax(mx));
-      const float rescale = m[r] == -INFINITY ? 0.0f : std::exp(m[r] - m_new);
-      v8 sum = splat(0.0f);
-      for (int j = 0; j < nk16; j += 8) {
-        v8 e = exp_neg(load(s + j) - splat(m_new));
-        store(s + j, e);
-        sum += e;
-      }
-      l[r] = l[r] * rescale + hsum(sum);
-      m[r] = m_new;
-      if (rescale != 1.0f)
-        for (int64_t c = 0; c < d_model; ++c) acc[r * d_model + c] *= rescale;
-    }
-    value_tile<R>(scores, v + k0 * d_model, d_model, nk, acc);
-  }
+  const int nk16 = (nk + 15) / 16 * 16;  // kt is zero-padded to 16 keys; the padded scores are masked below
+  score_tile<R>(q, d_model, kt, n_pad, nk16, scores);
   for (int r = 0; r < R; ++r) {
-    const float inv = 1.0f / l[r];
-    for (int64_t c = 0; c < d_model; ++c) out[r * d_model + c] = acc[r * d_model + c] * inv;
-    lse[r] = m[r] + std::log(l[r]);
+    float* s = scores + r * kKeyBlock;
+    for (int j = nk; j < nk16; ++j) s[j] = -INFINITY;
+    v8 mx = splat(-INFINITY);
+    for (int j = 0; j < nk16; j += 8) mx = mx > load(s + j) ? mx : load(s + j);
+    float& m = st.m[r0 + r];
+    const float m_new = std::max(m, hmax(mx));
+    const float rescale = m == -INFINITY ? 0.0f : std::exp(m - m_new);
+    v8 sum = splat(0.0f);
+    for (int j = 0; j < nk16; j += 8) {
+      v8 e = exp_neg(load(s + j) - splat(m_new));
+      store(s + j, e);
+      sum += e;
+    }
+    st.l[r0 + r] = st.l[r0 + r] * rescale + hsum(sum);
+    m = m_new;
+    if (rescale != 1.0f) {
+      float* a = st.acc + (r0 + r) * d_model;
+      for (int64_t c = 0; c < d_model; c += 8) store(a + c, load(a + c) * splat(rescale));
+    }
   }
+  value_tile<R>(scores, v, d_model, nk, st.acc + r0 * d_model);
 }
 
-using RowsFn = void (*)(const float*, const float*, const float*, int64_t, int64_t, float*, float*);
-constexpr RowsFn kRowsFns[kRows + 1] = {nullptr, attend_rows<1>, attend_rows<2>, attend_rows<3>,
-                                        attend_rows<4>, attend_rows<5>, attend_rows<6>};
+using BlockFn = void (*)(const float*, const float*, int64_t, const float*, int64_t, int, RowState&, int);
+constexpr BlockFn kBlockFns[kRows + 1] = {nullptr, attend_block<1>, attend_block<2>, attend_block<3>,
+                                          attend_block<4>, attend_block<5>, attend_block<6>};
+
+// `rows` (<= kQueryBlock) query rows against all keys, key block by key block: each block of K^T and V (2 x 32 KB
+// at head_dim 64) is read from cache by every micro-tile of the item, not streamed from memory once per tile.
+void attend_rows(const float* q, const float* kt, int64_t n_pad, const float* v, int64_t n, int64_t d_model,
+                 int rows, float* out, float* lse) {
+  RowState st;
+  for (int r = 0; r < rows; ++r) st.m[r] = -INFINITY, st.l[r] = 0.0f;
+  std::fill(st.acc, st.acc + rows * d_model, 0.0f);
+  for (int64_t k0 = 0; k0 < n; k0 += kKeyBlock) {
+    const int nk = static_cast<int>(std::min<int64_t>(kKeyBlock, n - k0));
+    for (int r0 = 0; r0 < rows; r0 += kRows) {
+      const int tile = std::min(kRows, rows - r0);
+      kBlockFns[tile](q + r0 * d_model, kt + k0, n_pad, v + k0 * d_model, d_model, nk, st, r0);
+    }
+  }
+  for (int r = 0; r < rows; ++r) {
+    const float inv = 1.0f / st.l[r];
+    for (int64_t c = 0; c < d_model; ++c) out[r * d_model + c] = st.acc[r * d_model + c] * inv;
+    lse[r] = st.m[r] + std::log(st.l[r]);
+  }
+}
 
 // Items [begin, end) of one round, taken through `next` by whoever is running; `done` counts the finished ones.
 struct Round {
@@ -187,12 +206,8 @@ struct Work {
   void attend(int64_t item) {
     const int64_t h = item / blocks_per_head, blk = item % blocks_per_head;
     const int64_t row0 = blk * kQueryBlock, row1 = std::min(n, row0 + kQueryBlock);
-    const float* th = kt.data() + h * d_model * n_pad;
-    const float* vh = v + h * n * d_model;
-    for (int64_t r = row0; r < row1; r += kRows) {
-      const int rows = static_cast<int>(std::min<int64_t>(kRows, row1 - r));
-      kRowsFns[rows](q + (h * n + r) * d_model, th, vh, n, d_model, out + (h * n + r) * d_model, lse + h * n + r);
-    }
+    attend_rows(q + (h * n + row0) * d_model, kt.data() + h * d_model * n_pad, n_pad, v + h * n * d_model, n,
+                d_model, static_cast<int>(row1 - row0), out + (h * n + row0) * d_model, lse + h * n + row0);
   }
 
   void drain(int which) {
@@ -222,7 +237,7 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Bu
   int64_t bh = 1;
   for (size_t i = 0; i + 2 < dims.size(); ++i) bh *= dims[i];
   if (d_model % 16 != 0 || d_model > kMaxHeadDim)
-    return ffi::Error::InvalidArgument("attention: head_dim must be a multiple of 16, at most 256");
+    return ffi::Error::InvalidArgument("attention: head_dim must be a multiple of 16, at most 128");
   auto work = std::make_shared<Work>();
   work->q = q.typed_data(), work->k = k.typed_data(), work->v = v.typed_data();
   work->out = out->typed_data(), work->lse = lse->typed_data();
