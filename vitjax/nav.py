@@ -47,12 +47,14 @@ class Pilot:
 
 
 def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None = None,
-          compute_dtype: str | None = None, **controller_args) -> Pilot:
+          compute_dtype: str | None = None, attention: str | None = None, **controller_args) -> Pilot:
     """A Pilot from a loaded model (vitjax.load), run with the model's `execution`; resolution defaults to the
     model's training resolution; compute_dtype="bfloat16" runs the matmuls in bf16 with f32 accumulation
-    (vitjax/matmul.py), overriding the model's execution."""
+    (vitjax/matmul.py), attention="ffi" the fused C++ attention kernel (vitjax/kernels/), each overriding the
+    model's execution."""
     cfg = controller.ControllerConfig(task=task, **controller_args)
     ex = model.execution if compute_dtype is None else model.execution.replace(compute_dtype=compute_dtype)
+    ex = ex if attention is None else ex.replace(attention=attention)
     config = NavConfig(model.config, cfg, model.resolution if resolution is None else resolution, ex)
     g = config.resolution // backbones.stride(model.config.backbone)
     pos = backbones.pos_embed_for(model.params, (g, g), model.config.backbone)  # None for a CNN

@@ -38,7 +38,7 @@ FRAME_FILE = ROOT / "nav" / "assets" / "duckietown_frame.jpg"
 # Every pipeline runs the project's controller: the deployed lane controller (the PyTorch side re-does it in numpy).
 # The networks (the four backbones with the authors' MLP head) are in nav/bench/models.py.
 CONTROL = controller.ControllerConfig(task="lane")
-VITJAX = ("vitjax", "vitjax-bf16")
+VITJAX = ("vitjax", "vitjax-bf16", "vitjax-ffi")  # f32, bf16 matmuls, f32 with the fused attention kernel
 FRAMEWORKS = (*VITJAX, "torch", *PEERS)
 
 
@@ -74,17 +74,19 @@ def frame():
     return cv2.resize(rgb, (640, 480), interpolation=cv2.INTER_LINEAR)
 
 
-def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None) -> Pipeline:
-    """`vitjax.nav.step` on the bundled frame (random weights of seed 0), with its device memory and both matmuls."""
+def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None, attention: str = "jax") -> Pipeline:
+    """`vitjax.nav.step` on the bundled frame (random weights of seed 0), with its device memory and both matmuls;
+    attention="ffi": the fused C++ attention kernel (its build status goes into `info`)."""
     import jax
 
     from vitjax import nav, segmenter
+    from vitjax.kernels import attention_ffi
 
     cfg = bench_models.segmenter_config(model_token)
     key = jax.random.key(0)
     params = segmenter.init(key, cfg)
     model = segmenter.Segmenter(params, cfg, CLASS_NAMES, r, {})
-    pilot = nav.pilot(model, task=CONTROL.task, resolution=r, compute_dtype=compute_dtype)
+    pilot = nav.pilot(model, task=CONTROL.task, resolution=r, compute_dtype=compute_dtype, attention=attention)
     camera, phi = jax.device_put(frame()), nav.initial_state()
     a = jax.random.normal(key, (2048, 2048))
     mm = jax.jit(lambda a: a @ a)
@@ -99,7 +101,8 @@ def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None) -> Pi
         return {"device_peak_mb": stats["peak_bytes_in_use"] / 2**20} if "peak_bytes_in_use" in stats else {}
 
     trained = {k: v for k, v in params.items() if k != backbones.STATS}  # running statistics are not parameters
-    info = {"device": str(jax.devices()[0]), "params": param_tree.param_count(trained), "jax": jax.__version__}
+    info = {"device": str(jax.devices()[0]), "params": param_tree.param_count(trained), "jax": jax.__version__,
+            "attention": attention_ffi.status() if attention == "ffi" else "jax"}
     return Pipeline(run=lambda: jax.block_until_ready(nav.step(pilot, camera, phi)),
                     matmul=lambda: mm(a).block_until_ready(), info=info, memory=memory,
                     matmul_bf16=lambda: mm16(a16).block_until_ready())
@@ -176,7 +179,8 @@ def build(framework: str, model, r: int) -> Pipeline:
         return pipeline_torch(model, r)
     if framework in PEERS:
         return pipeline_peer(framework, model, r)
-    return pipeline_vitjax(model, r, "bfloat16" if framework == "vitjax-bf16" else None)
+    return pipeline_vitjax(model, r, "bfloat16" if framework == "vitjax-bf16" else None,
+                           "ffi" if framework == "vitjax-ffi" else "jax")
 
 
 def serve(framework: str, model, r: int) -> int:
