@@ -1,0 +1,100 @@
+"""`auto` by measurement: how a pilot runs fastest on this machine (compute dtype, attention implementation).
+
+    from vitjax import fastest
+    choice = fastest.choose(model, resolution=240)   # {"compute_dtype": None | "bfloat16", "attention": "jax" |
+                                                     #  "ffi", "ms": {candidate: median ms}, "cached": bool}
+    pilot = nav.pilot(model, resolution=240, compute_dtype=choice["compute_dtype"], attention=choice["attention"])
+
+Each candidate (float32 with the JAX attention, bf16 matmuls, float32 with the fused C++ attention kernel where
+it builds) runs `nav.step` on a blank 480x640 camera frame: one call to compile, then `rounds` rounds of a
+short burst, candidates interleaved round by round so that a change in the machine's load hits all of them;
+the fastest median wins. The answer is cached (`$VITJAX_KERNEL_CACHE`/fastest.json, default
+~/.cache/vitjax/kernels) by the model's architecture, the resolution, the jax version, the kernel sources and
+the CPU's flags: a later run on the same machine reuses it; another machine measures again. Off the CPU the
+kernel is not a candidate.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+from vitjax import nav
+from vitjax.kernels import attention_ffi, build
+
+CANDIDATES = {"float32": (None, "jax"), "bfloat16": ("bfloat16", "jax"), "float32+ffi": (None, "ffi")}
+FRAME_SHAPE = (480, 640, 3)
+
+
+def _key(model, resolution: int) -> str:
+    source = (build.HERE / f"{attention_ffi.KERNEL}.cc").read_bytes()
+    parts = [repr(model.config), str(resolution), jax.__version__, jax.default_backend(), build.cpu_flags(),
+             hashlib.sha256(source).hexdigest()[:16]]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
+
+
+def _cache_file():
+    return build.cache_dir() / "fastest.json"
+
+
+def _read_cache() -> dict:
+    try:
+        with open(_cache_file()) as f:
+            data = json.load(f)
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_cache(key: str, entry: dict) -> None:
+    path = _cache_file()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = _read_cache() | {key: entry}
+    fd, tmp = tempfile.mkstemp(prefix="fastest", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+def candidates() -> dict:
+    """The candidates this machine can run: the kernel only where it builds (and the backend is the CPU)."""
+    return {k: v for k, v in CANDIDATES.items() if v[1] != "ffi" or attention_ffi.available()}
+
+
+def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2) -> dict:
+    """Median ms per nav.step of each candidate, interleaved round by round."""
+    frame = jax.device_put(np.zeros(FRAME_SHAPE, np.uint8))
+    steps = {}
+    for name, (dtype, attention) in candidates().items():
+        pilot = nav.pilot(model, resolution=resolution, compute_dtype=dtype, attention=attention)
+        phi = nav.initial_state(pilot)
+        steps[name] = (pilot, phi)
+        jax.block_until_ready(nav.step(pilot, frame, phi))  # compile
+    times = {name: [] for name in steps}
+    for _ in range(rounds):
+        for name, (pilot, phi) in steps.items():
+            n, t0 = 0, time.perf_counter()
+            while n == 0 or time.perf_counter() - t0 < burst_s:
+                jax.block_until_ready(nav.step(pilot, frame, phi))
+                n += 1
+            times[name].append((time.perf_counter() - t0) / n)
+    return {name: round(1e3 * float(np.median(t)), 3) for name, t in times.items()}
+
+
+def choose(model, resolution: int, rounds: int = 5) -> dict:
+    """The fastest candidate for `model` at `resolution` on this machine (measured once, then cached)."""
+    key = _key(model, resolution)
+    cached = _read_cache().get(key)
+    if isinstance(cached, dict) and cached.get("winner") in CANDIDATES:
+        ms, winner, was_cached = cached.get("ms", {}), cached["winner"], True
+    else:
+        ms = measure(model, resolution, rounds)
+        winner, was_cached = min(ms, key=ms.get), False
+        _write_cache(key, {"winner": winner, "ms": ms})
+    dtype, attention = CANDIDATES[winner]
+    return {"compute_dtype": dtype, "attention": attention, "winner": winner, "ms": ms, "cached": was_cached}
