@@ -41,6 +41,21 @@ def test_tiny_benchmark_writes_json(tmp_path):
     assert "ViT 1 block" in proc.stdout
 
 
+def test_ffi_row_times_the_fused_kernel_beside_jax(tmp_path):
+    """--ffi: a third vitjax worker with the fused attention kernel, its build status in the row, paired too."""
+    from vitjax.kernels import attention_ffi
+
+    out = tmp_path / "bench.json"
+    cmd = [sys.executable, "-m", "nav.bench", "--depths", "1", "--resolutions", "64", "--reps", "1", "--ffi",
+           "--json", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    ffi = row["vitjax-ffi"]
+    assert ffi["images_per_s"] > 0 and len(ffi["times_s"]) == 1 and row["vitjax"]["attention"] == "jax"
+    assert ffi["attention"] == attention_ffi.status() and "ffi im/s" in proc.stdout
+
+
 def test_flop_count_matches_a_hand_count():
     # 901 tokens, one block: qkv 2*901*384*1152, attention 2*2*901^2*384, proj 2*901*384^2, mlp 2*2*901*384*1536
     block = 2 * 901 * 384 * 1152 + 4 * 901**2 * 384 + 2 * 901 * 384**2 + 4 * 901 * 384 * 1536
@@ -91,7 +106,8 @@ def test_a_failing_worker_is_reported_and_the_others_still_run():
     out = pipelines.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
     assert out["no-such-framework"] == {
         "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
-                 "('vitjax', 'vitjax-bf16', 'torch', 'torch-compile', 'onnxruntime', 'openvino-f32', 'openvino')"}
+                 "('vitjax', 'vitjax-bf16', 'vitjax-ffi', 'torch', 'torch-compile', 'onnxruntime', 'openvino-f32', "
+                 "'openvino')"}
     assert len(out["vitjax"]["times_s"]) == 1 and "ratio" not in out["vitjax"]
 
 
