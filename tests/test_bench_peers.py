@@ -86,7 +86,7 @@ def test_tiny_benchmark_with_peers_writes_ratios_and_versions(tmp_path):
     assert row["torch-compile"]["torch"] == row["torch"]["torch"] and row["torch-compile"]["compile_s"] > 0
     assert row["onnxruntime"]["onnxruntime"] == "1.32.0"
     assert row["openvino-f32"]["openvino_precision"] == "f32"
-    for fw in pipelines.VITJAX:
+    for fw in ("vitjax", "vitjax-bf16"):  # the vitjax pipelines the command asked for (no --ffi)
         j = row[fw]
         assert set(j["ratios"]) == set(others)
         assert set(j["peer_rounds"]["ratios"]) == set(bench_peers.PEERS)  # the peers' own paired rounds

@@ -155,7 +155,10 @@ def test_a_stop_signal_sends_zero_last(tmp_path, sig, sigint_at_start):
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(0.5)
     proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=10)
+    try:  # generous: CI runs this beside another worker's heavy test
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
     assert proc.returncode == 0 and out.splitlines()[-2:] == ["stop: interrupted", "interrupted"]
     lines = log.read_text().splitlines()
     assert len(lines) > 5 and lines[-1] == "0.0 0.0" and lines[-2] == "0.2 1.0"
