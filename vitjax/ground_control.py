@@ -19,7 +19,8 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    command (`prior` patches' worth, its x^2 term fading by `curvature_fade`): the filter across frames, which
    also carries the model through frames with no line in view.
 3. Obstacles (task "obstacles" only; lane following reads the lines only, as the authors' lane masks do, so
-   that a yellow dash the segmenter calls a duck neither stops the robot nor starts a pass): the bottom patch of each column of a duckie or duckiebot is where it stands. The nearest one within
+   that a yellow dash the segmenter calls a duck neither stops the robot nor starts a pass): the bottom patch
+   of each column of a duckie or duckiebot is where it stands. The nearest one within
    `corridor` of our lane's centre is `ahead`, of the other lane's `other` (beyond the band the lane is taken
    to go on straight). Signs stand beside the road: they are never passed, they only slow the robot.
 4. Passing: when `ahead` is nearer than `pass_trigger`, the other lane is free `pass_clear` beyond it and the
@@ -38,9 +39,10 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
 
 The parameters were tuned on the training maps with perfect perception (nav.evaluate --baseline labels) and
 frozen before any held-out map or random layout was driven; every results JSON records them.
-phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s]: elapsed_s is the time from the previous
-frame to this one, driven under the previous command: `period` unless the caller says otherwise (`with_elapsed`: a
-loop whose model takes longer than a period holds each command several periods, and the lane model must move that far).
+phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s]: elapsed_s is the time from the
+previous frame to this one, driven under the previous command: `period` unless the caller says otherwise
+(`with_elapsed`: a loop whose model takes longer than a period holds each command several periods, and the lane
+model must move that far).
 """
 from __future__ import annotations
 
@@ -120,7 +122,8 @@ def _predicted(phi, p: GroundParams):
     ds = p.speed_gain * phi[4] * phi[6]  # m driven
     dth = p.yaw_gain * phi[5] * phi[6]  # rad turned (left +)
     # the x^2 term is weakly seen over the band: without lines bending it, it fades (roads are mostly straight)
-    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c * p.curvature_fade ** (phi[6] / p.period)]), ds
+    fade = p.curvature_fade ** (phi[6] / p.period)
+    return jnp.stack([a + b * ds + c * ds * ds, b + 2 * c * ds - dth, c * fade]), ds
 
 
 def _fit(x, y, offset, weight, prior_model, p: GroundParams):
@@ -226,6 +229,6 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     right = lines * (cy.reshape(gh, gw) <= 0)
     phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega, jnp.float32(p.period)])]).astype(jnp.float32)
     out = {"left": left, "right": right, "left_energy": jnp.sum(left), "right_energy": jnp.sum(right),
-           "steer": y_target, "curvature": curvature, "v": v, "omega": omega, "lane_model": model, "obstacle_ahead_m": ahead,
-           "obstacle_other_m": other, "passing": in_pass}
+           "steer": y_target, "curvature": curvature, "v": v, "omega": omega, "lane_model": model,
+           "obstacle_ahead_m": ahead, "obstacle_other_m": other, "passing": in_pass}
     return phi_next, out
