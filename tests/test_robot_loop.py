@@ -135,7 +135,10 @@ def test_a_stop_signal_sends_zero_last(tmp_path, sig, sigint_at_start):
     """A real process on an endless source; SIGINT or SIGTERM must leave (0, 0) as the final command, also
     when the process started with SIGINT ignored (as a background job of a non-interactive shell does)."""
     log = tmp_path / "commands.txt"
+    # The child sets its own SIGINT disposition: a preexec_fn would fork this JAX-threaded worker.
     script = textwrap.dedent(f"""
+        import signal
+        signal.signal(signal.SIGINT, signal.{"SIG_IGN" if sigint_at_start == signal.SIG_IGN else "default_int_handler"})
         import numpy as np, sys
         from nav.robot import loop as robot_loop
         class Endless:
@@ -145,13 +148,15 @@ def test_a_stop_signal_sends_zero_last(tmp_path, sig, sigint_at_start):
         class Wheels:
             def __init__(self): self.f = open({str(log)!r}, "w")
             def send(self, v, w): self.f.write(f"{{v}} {{w}}\\n"); self.f.flush()
-        print("ready", flush=True)
-        stats = robot_loop.run_loop(Endless(), Wheels(), lambda f: (0.2, 1.0, {{}}), rate_hz=100)
+        def policy(f, said=[]):  # "ready" once the loop runs, so its handlers are in place
+            if not said:
+                said.append(print("ready", flush=True))
+            return 0.2, 1.0, {{}}
+        stats = robot_loop.run_loop(Endless(), Wheels(), policy, rate_hz=100)
         print(stats["reason"], flush=True)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, sigint_at_start))
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(0.5)
     proc.send_signal(sig)
