@@ -6,6 +6,7 @@ Run from the repo root:  .venv/bin/python -m pytest -q tests/test_ground_control
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -23,6 +24,7 @@ G = 30  # a 240 input's class map
 ASPECT = 4 / 3
 GROUND = controller.ControllerConfig(task="obstacles", form="ground")
 P = GROUND.ground
+LANE_LAW_ONLY = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=False))
 _steer = jax.jit(controller.steer, static_argnums=(2, 3))
 
 
@@ -92,13 +94,16 @@ def test_off_centre_it_steers_back():
 
 @pytest.mark.parametrize("distance", [0.30, 0.40, 0.50])
 def test_speed_law_slows_for_what_cannot_be_passed(distance):
-    """An obstacle in our lane and one in the other lane beside it: no pass, v follows the speed law."""
+    """An obstacle in our lane and one in the other lane beside it: no pass, v follows the speed law (the lane
+    law's alone: the swept arc's dodge is tested below)."""
     cm = lane_map(obstacles=[(distance, 0.0), (distance + 0.05, 0.265)])
-    _, out = drive(cm)
+    _, out = drive(cm, config=LANE_LAW_ONLY)
     seen = float(out["obstacle_ahead_m"])
     assert seen == pytest.approx(distance, abs=0.05)
     assert not out["passing"]
-    expect = GROUND.v * min(1.0, max(0.0, (seen - P.stop) / (P.slow - P.stop)))
+    nearest = min(seen, float(out["arc_clear_m"]))  # the lane's corridor or the arc driven, whichever is nearer
+    assert nearest == pytest.approx(distance, abs=0.05)
+    expect = GROUND.v * min(1.0, max(0.0, (nearest - P.stop) / (P.slow - P.stop)))
     expect /= 1 + P.curve_slow * abs(float(out["curvature"]))  # nearly straight: at most 1 % slower
     assert float(out["v"]) == pytest.approx(expect, rel=1e-5)
     assert 0 < float(out["v"]) < GROUND.v
@@ -121,6 +126,20 @@ def test_slower_in_a_tight_curve():
 def test_stops_before_a_blocked_lane_and_does_not_spin():
     _, out = drive(lane_map(obstacles=[(0.2, 0.0), (0.25, 0.265)]))
     assert float(out["v"]) == 0.0 and float(out["omega"]) == 0.0
+
+
+def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
+    """Our lane blocked 0.27 m ahead and the other lane 0.65 m ahead (no pass): the lane law alone drives
+    straight on, slowing; the swept arc turns onto the nearest free arc, left (a right one would cross the white
+    line), free as far as it looks."""
+    cm = lane_map(obstacles=[(0.28, 0.0), (0.6, 0.265)])
+    _, without = drive(cm, config=LANE_LAW_ONLY)
+    _, out = drive(cm)
+    assert abs(float(without["curvature"])) < 0.2 and not out["passing"]
+    assert float(out["curvature"]) > 1.0 and float(out["arc_clear_m"]) >= P.swept_need
+    # the arc is free but for the edge of the view: the speed law reads its clearance, no longer the lane's
+    expect = GROUND.v * (float(out["arc_clear_m"]) - P.stop) / (P.slow - P.stop)
+    assert float(out["v"]) == pytest.approx(expect / (1 + P.curve_slow * float(out["curvature"])), rel=1e-5)
 
 
 def test_passes_on_the_left_when_the_other_lane_is_free():

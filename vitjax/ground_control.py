@@ -28,10 +28,17 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    extrapolated), the target becomes the other lane until the robot has driven `pass_extra` past the object
    (the distance left is state, counted down by the commanded speed). A pass into something nearer than what
    it passes is called off.
-5. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) / (1 + curve_slow |curvature|) for the nearest
-   object d in the lane being driven and the path curvature steered: it slows for what is near, stops for what
-   cannot be passed (and does not turn while stopped), and slows in tight curves.
-6. Steering, law "tracking" (the default; nav/closedloop/privileged.py's law on the true pose, Kanayama et al.):
+5. Swept arc (`swept`, vitjax/swept_path.py): the lane corridors miss what stands on the path the robot is
+   really on when it swings wide at a curve's exit or meets an object just past it. The arc of the curvature
+   the steering law below wants is checked for objects (`min_hits` bottom-edge patches within `half_width`);
+   when it is blocked nearer than `swept_need`, the nearest of `swept_candidates` arcs that is free is steered
+   instead (the white lines are walls for those, a dodge stays on the road, and so is the edge of the view,
+   beyond which nothing is known to be free). Its clearance is d below: with
+   the lane's nearest object when the lane law's arc is free, alone on a dodge.
+6. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) / (1 + curve_slow |curvature|) for the nearest
+   object d in the lane being driven or on the arc, and the path curvature steered: it slows for what is near,
+   stops for what cannot be passed (and does not turn while stopped), and slows in tight curves.
+7. Steering, law "tracking" (the default; nav/closedloop/privileged.py's law on the true pose, Kanayama et al.):
    yaw rate = u (kappa + k_y e + k_h sin(heading error)) with e the target lane centre's offset at the axle
    (clipped to `max_offset`, so a lane change runs at a bounded angle), kappa the model's curvature `preview`
    ahead and u the ground speed; law "pursuit": pure pursuit of the centre `lookahead` ahead. omega = yaw rate /
@@ -51,7 +58,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from vitjax import camera
+from vitjax import camera, swept_path
 from vitjax.classes import CLASS_ID
 
 # gym-duckietown 6.1.34, measured: ground speed = SPEED_GAIN * v m/s, yaw rate = YAW_GAIN * omega rad/s (DuckietownEnv's
@@ -93,11 +100,21 @@ class GroundParams:
     pass_max_slope: float = 0.35  # start a pass only with the lane within atan(0.35) = 19 degrees of the heading
     pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read
     curve_slow: float = 0.1  # m: v is divided by 1 + curve_slow * |the commanded path curvature (1/m)|
+    swept: bool = True  # check the commanded arc itself for objects (vitjax/swept_path.py), and dodge on it
+    half_width: float = 0.1  # m: the robot's half width with a margin, for the swept arc
+    line_margin: float = 0.03  # m: a dodge may not take the robot's centre this near a white line (off the road)
+    min_hits: int = 2  # obstacle patches on an arc that block it
+    swept_need: float = 0.3  # m: an arc free this far is taken as it is; else the nearest free one
+    swept_horizon: float = 0.6  # m: how far along an arc objects count
+    swept_max_curvature: float = 8.0  # 1/m: the candidates span +-this ...
+    swept_candidates: int = 33  # ... in this many curvatures
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
         if self.law not in ("tracking", "pursuit"):
             raise ValueError(f"law must be 'tracking' or 'pursuit', got {self.law!r}")
+        if self.swept_horizon < self.slow:  # a free arc must not slow the robot
+            raise ValueError(f"swept_horizon {self.swept_horizon} must be at least slow {self.slow}")
 
     def camera(self) -> dict:
         return {"height": self.camera_height, "tilt_deg": self.camera_tilt_deg,
@@ -219,6 +236,25 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         kappa = 2 * model[2] / (1.0 + slope * slope) ** 1.5
         offset = jnp.clip(y_target, -p.max_offset, p.max_offset)  # a lane change at a bounded angle
         curvature = kappa + p.k_y * offset + p.k_h * jnp.sin(jnp.arctan(model[1]))
+    if p.swept:  # what stands on the arc really driven, wherever the lane model puts it
+        obstacles = (road | signs).ravel()
+        candidates = jnp.concatenate([curvature[None], jnp.linspace(
+            -p.swept_max_curvature, p.swept_max_curvature, p.swept_candidates)])  # (K,) 1/m
+        reach = swept_path.arc_clearance(jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), obstacles, candidates,
+                                         p.half_width, p.swept_horizon, p.min_hits)
+        # a dodge stays on the road: the white lines are walls for every arc but the one the lane law wants
+        walls = swept_path.arc_clearance(jnp.asarray(cx), jnp.asarray(cy), white, candidates, p.line_margin,
+                                         p.swept_horizon, p.min_hits)
+        # ... and an arc into ground the camera does not see is not known to be free
+        seen = swept_path.arc_in_view(candidates, p.camera(), aspect, p.near, p.swept_horizon)
+        reach = jnp.minimum(reach, jnp.minimum(walls, seen).at[0].set(p.swept_horizon))
+        wanted = curvature
+        curvature, clear = swept_path.choose_arc(wanted, candidates, reach, p.swept_need)
+        # on the lane law's own arc, the nearer of the two; on a dodge, the arc driven (what stands in the lane
+        # is then beside the path: counting it would stop the robot short of an object it is steering round)
+        d_path = jnp.where(curvature == wanted, jnp.minimum(d_path, clear), clear)
+    else:
+        clear = jnp.float32(p.swept_horizon)
     # slower where the path bends hard (tight curves, recoveries): a held command turns the robot less far off
     v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0) / (1.0 + p.curve_slow * jnp.abs(curvature))
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
@@ -230,5 +266,6 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega, jnp.float32(p.period)])]).astype(jnp.float32)
     out = {"left": left, "right": right, "left_energy": jnp.sum(left), "right_energy": jnp.sum(right),
            "steer": y_target, "curvature": curvature, "v": v, "omega": omega, "lane_model": model,
-           "obstacle_ahead_m": ahead, "obstacle_other_m": other, "passing": in_pass}
+           "obstacle_ahead_m": ahead, "obstacle_other_m": other, "passing": in_pass,
+           "arc_clear_m": clear}
     return phi_next, out
