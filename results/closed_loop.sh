@@ -9,7 +9,7 @@
 #   bash results/closed_loop.sh ground          # rows labels_ground, vit1_240_ground, vit1_240 (the authors'
 #                                               # proportional form, same model), dtcore_agent_v022 (our speed)
 #   INCIDENTS=1 bash results/closed_loop.sh ... # also --incidents $PLOTS/incidents/ROW_MAP (the causes column)
-#   bash results/closed_loop.sh layouts ROW     # ROW on random layouts 0-9 of vitjax_heldout_obstacles
+#   bash results/closed_loop.sh layouts ROW     # ROW on random layouts 0-9 of vitjax_heldout_obstacles (SEEDS="3 4": some)
 #                                               # (results/closed_loop/layouts/ROW_vitjax_heldout_obstacles_layoutK.json)
 #
 # Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
@@ -65,11 +65,12 @@ run_layouts() {  # run_layouts ROW: the held-out obstacle map's random layouts 0
   local row=$1 map=vitjax_heldout_obstacles
   local args; args=$(row_args "$row") || { echo "closed_loop.sh: unknown row '$row'" >&2; exit 2; }
   mkdir -p "$PLOTS" results/closed_loop/layouts
-  for seed in 0 1 2 3 4 5 6 7 8 9; do
+  for seed in ${SEEDS:-0 1 2 3 4 5 6 7 8 9}; do
     echo "== $row $map layout $seed" >&2
     # shellcheck disable=SC2086
     "$PY" -m nav.evaluate $args --scene obstacles --map "$map" --layout random --seed "$seed" --laps 5 \
-      --json "results/closed_loop/layouts/${row}_${map}_layout${seed}.json" --plot "$PLOTS/${row}_${map}_layout${seed}.png"
+      --json "results/closed_loop/layouts/${row}_${map}_layout${seed}.json" --plot "$PLOTS/${row}_${map}_layout${seed}.png" \
+      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}_layout${seed}"}
   done
 }
 

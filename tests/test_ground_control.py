@@ -142,6 +142,19 @@ def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
     assert float(out["v"]) == pytest.approx(expect / (1 + P.curve_slow * float(out["curvature"])), rel=1e-5)
 
 
+def test_an_object_that_left_the_view_still_blocks_the_arc():
+    """A duck at the bottom of the view, 3 cm right of our path: one frame later, driven 4 cm, it is nearer than
+    the camera sees, but remembered (phi's obstacle points) and still on the arc, so the robot stops short."""
+    phi, out = drive(lane_map(obstacles=[(0.16, -0.03)]), frames=1)
+    remembered = np.asarray(phi[7:]).reshape(2, -1)
+    assert remembered[0].min() == pytest.approx(0.16, abs=0.03)
+    phi = phi.at[4].set(0.04 / (P.speed_gain * P.period)).at[5].set(0.0)  # as if it drove 4 cm straight
+    _, after = _steer(lane_map(), phi, GROUND, ASPECT)  # the duck is out of view
+    assert float(after["arc_clear_m"]) < P.stop and float(after["v"]) == 0.0
+    _, forgetful = _steer(lane_map(), controller.initial_state(GROUND), GROUND, ASPECT)
+    assert float(forgetful["v"]) == pytest.approx(GROUND.v, rel=0.01)
+
+
 def test_passes_on_the_left_when_the_other_lane_is_free():
     phi, out = drive(lane_map(obstacles=[(0.5, 0.0)]), frames=2)
     assert out["passing"] and float(out["omega"]) > 0.5  # towards the other lane

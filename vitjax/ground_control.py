@@ -24,17 +24,18 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    `corridor` of our lane's centre is `ahead`, of the other lane's `other` (beyond the band the lane is taken
    to go on straight). Signs stand beside the road: they are never passed, they only slow the robot.
 4. Passing: when `ahead` is nearer than `pass_trigger`, the other lane is free `pass_clear` beyond it and the
-   lane is straight where it is read (a pass is never started into a curve, where the lanes ahead are
-   extrapolated), the target becomes the other lane until the robot has driven `pass_extra` past the object
-   (the distance left is state, counted down by the commanded speed). A pass into something nearer than what
-   it passes is called off.
+   lane is straight where it is read (a pass is not started into a curve, where the lanes ahead are
+   extrapolated, unless the object is nearer than `pass_near`, inside the band where the lane is read), the
+   target becomes the other lane until the robot has driven `pass_extra` past the object (the distance left is
+   state, counted down by the commanded speed). A pass into something nearer than what it passes is called off.
 5. Swept arc (`swept`, vitjax/swept_path.py): the lane corridors miss what stands on the path the robot is
    really on when it swings wide at a curve's exit or meets an object just past it. The arc of the curvature
-   the steering law below wants is checked for objects (`min_hits` bottom-edge patches within `half_width`);
-   when it is blocked nearer than `swept_need`, the nearest of `swept_candidates` arcs that is free is steered
-   instead (the white lines are walls for those, a dodge stays on the road, and so is the edge of the view,
-   beyond which nothing is known to be free). Its clearance is d below: with
-   the lane's nearest object when the lane law's arc is free, alone on a dodge.
+   the steering law below wants is checked for obstacle points (`min_hits` within `half_width`): this frame's
+   bottom edges and those remembered since they left the view (vitjax/obstacle_memory.py: an object passed
+   close by is still there when the lane law turns back). When it is blocked nearer than `swept_need`, the
+   nearest of `swept_candidates` arcs that is free is steered instead; the white lines are walls for those (a
+   dodge stays on the road), and so is the edge of the view (beyond it nothing is known to be free). Its
+   clearance is d below: with the lane's nearest object when the lane law's arc is free, alone on a dodge.
 6. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) / (1 + curve_slow |curvature|) for the nearest
    object d in the lane being driven or on the arc, and the path curvature steered: it slows for what is near,
    stops for what cannot be passed (and does not turn while stopped), and slows in tight curves.
@@ -46,7 +47,8 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
 
 The parameters were tuned on the training maps with perfect perception (nav.evaluate --baseline labels) and
 frozen before any held-out map or random layout was driven; every results JSON records them.
-phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s]: elapsed_s is the time from the
+phi (STATE,) float32 = [a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s, x (POINTS,), y (POINTS,)], the last
+two the obstacle points remembered out of view (vitjax/obstacle_memory.py); elapsed_s is the time from the
 previous frame to this one, driven under the previous command: `period` unless the caller says otherwise
 (`with_elapsed`: a loop whose model takes longer than a period holds each command several periods, and the lane
 model must move that far).
@@ -58,7 +60,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from vitjax import camera, swept_path
+from vitjax import camera, obstacle_memory, swept_path
 from vitjax.classes import CLASS_ID
 
 # gym-duckietown 6.1.34, measured: ground speed = SPEED_GAIN * v m/s, yaw rate = YAW_GAIN * omega rad/s (DuckietownEnv's
@@ -66,7 +68,7 @@ from vitjax.classes import CLASS_ID
 SIM_SPEED_GAIN = 0.699
 SIM_YAW_GAIN = 0.4455
 ROAD_OBSTACLES = ("duckiebot", "duck")  # passed in the other lane; a "sign" only slows the robot
-STATE = 7  # a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s
+STATE = 7 + 2 * obstacle_memory.POINTS  # a, b, c, pass_left_m, v_prev, omega_prev, elapsed_s, remembered x, y
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +100,8 @@ class GroundParams:
     pass_clear: float = 0.6  # m: the other lane must be free this far beyond the object
     pass_extra: float = 0.45  # m: stay in the other lane this far past the object's near edge
     pass_max_slope: float = 0.35  # start a pass only with the lane within atan(0.35) = 19 degrees of the heading
-    pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read
+    pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read,
+    pass_near: float = 0.35  # m: ... or the object this near, inside the band where the lane is read, not guessed
     curve_slow: float = 0.1  # m: v is divided by 1 + curve_slow * |the commanded path curvature (1/m)|
     swept: bool = True  # check the commanded arc itself for objects (vitjax/swept_path.py), and dodge on it
     half_width: float = 0.1  # m: the robot's half width with a margin, for the swept arc
@@ -123,7 +126,8 @@ class GroundParams:
 
 def initial_state(p: GroundParams):
     """The robot centred in its lane, heading along it, not passing, at rest."""
-    return jnp.asarray([p.lane_width / 2, 0, 0, 0, 0, 0, p.period], jnp.float32)
+    lane = jnp.asarray([p.lane_width / 2, 0, 0, 0, 0, 0, p.period], jnp.float32)
+    return jnp.concatenate([lane, obstacle_memory.empty().ravel()])
 
 
 def with_elapsed(phi, seconds):
@@ -191,6 +195,7 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     band = np.isfinite(cx) & (cx >= p.near) & (cx <= p.far)
     cx, cy = np.nan_to_num(cx).ravel(), np.nan_to_num(cy).ravel()
     ok_bottom = np.isfinite(bx) & (bx > 0)
+    nearest_seen = float(np.min(bx[ok_bottom]))  # m: the frame's bottom edge on the ground
     bx, by = np.nan_to_num(bx, nan=1e3), np.nan_to_num(by)
 
     predicted, ds = _predicted(phi, p)
@@ -218,7 +223,9 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     # Only on a straight stretch, heading along it: in and before a curve the lane ahead is extrapolated, and
     # the objects beyond the curve would seem to be in it.
     straight = (jnp.abs(model[1]) < p.pass_max_slope) & (jnp.abs(2 * model[2]) < p.pass_max_curvature)
-    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear) & straight
+    # ... unless the object is so near that it stands where the lane is read (just past a curve's exit: else the
+    # robot stops before it, or edges round it and turns back into it once it is out of view)
+    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear) & (straight | (ahead < p.pass_near))
     pass_left = jnp.maximum(phi[3] - ds, jnp.where(trigger, ahead + p.pass_extra, 0.0))
     # a pass into something nearer than what it passes is called off: back to our lane (or stop before both)
     pass_left = jnp.where((other < ahead) & (other < p.slow), 0.0, pass_left)
@@ -237,11 +244,18 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         offset = jnp.clip(y_target, -p.max_offset, p.max_offset)  # a lane change at a bounded angle
         curvature = kappa + p.k_y * offset + p.k_h * jnp.sin(jnp.arctan(model[1]))
     if p.swept:  # what stands on the arc really driven, wherever the lane model puts it
+        # this frame's obstacle points and those remembered out of view (moved by the previous command)
+        dth = p.yaw_gain * phi[5] * phi[6]
+        memory = obstacle_memory.moved(phi[7:].reshape(2, obstacle_memory.POINTS), ds, dth)
+        memory = obstacle_memory.forget_seen(memory, obstacle_memory.in_view(memory, p.camera(), aspect,
+                                                                             nearest_seen))
         obstacles = (road | signs).ravel()
+        px = jnp.concatenate([jnp.asarray(bx.ravel()), memory[0]])
+        py = jnp.concatenate([jnp.asarray(by.ravel()), memory[1]])
+        hit = jnp.concatenate([obstacles, memory[0] < obstacle_memory.FAR / 2])
         candidates = jnp.concatenate([curvature[None], jnp.linspace(
             -p.swept_max_curvature, p.swept_max_curvature, p.swept_candidates)])  # (K,) 1/m
-        reach = swept_path.arc_clearance(jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), obstacles, candidates,
-                                         p.half_width, p.swept_horizon, p.min_hits)
+        reach = swept_path.arc_clearance(px, py, hit, candidates, p.half_width, p.swept_horizon, p.min_hits)
         # a dodge stays on the road: the white lines are walls for every arc but the one the lane law wants
         walls = swept_path.arc_clearance(jnp.asarray(cx), jnp.asarray(cy), white, candidates, p.line_margin,
                                          p.swept_horizon, p.min_hits)
@@ -253,8 +267,9 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         # on the lane law's own arc, the nearer of the two; on a dodge, the arc driven (what stands in the lane
         # is then beside the path: counting it would stop the robot short of an object it is steering round)
         d_path = jnp.where(curvature == wanted, jnp.minimum(d_path, clear), clear)
+        memory = obstacle_memory.nearest(memory, jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), obstacles)
     else:
-        clear = jnp.float32(p.swept_horizon)
+        wanted, clear, memory = curvature, jnp.float32(p.swept_horizon), obstacle_memory.empty()
     # slower where the path bends hard (tight curves, recoveries): a held command turns the robot less far off
     v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0) / (1.0 + p.curve_slow * jnp.abs(curvature))
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
@@ -263,9 +278,10 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     lines = (yellow | white).reshape(gh, gw).astype(jnp.float32)
     left = lines * (cy.reshape(gh, gw) > 0)
     right = lines * (cy.reshape(gh, gw) <= 0)
-    phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega, jnp.float32(p.period)])]).astype(jnp.float32)
+    phi_next = jnp.concatenate([model, jnp.stack([pass_left, v, omega, jnp.float32(p.period)]),
+                                memory.ravel()]).astype(jnp.float32)
     out = {"left": left, "right": right, "left_energy": jnp.sum(left), "right_energy": jnp.sum(right),
            "steer": y_target, "curvature": curvature, "v": v, "omega": omega, "lane_model": model,
            "obstacle_ahead_m": ahead, "obstacle_other_m": other, "passing": in_pass,
-           "arc_clear_m": clear}
+           "arc_clear_m": clear, "dodging": curvature != wanted}
     return phi_next, out
