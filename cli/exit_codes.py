@@ -5,3 +5,4 @@
 """
 
 EXIT_REFUSED = 2
+EXIT_PEER_LOST = 3  # a multi-process run whose other process died or never came (train/peer_watch.py)

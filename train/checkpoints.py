@@ -203,8 +203,9 @@ def set_aside(directory, epoch: int, run_dir) -> Path:
 
 
 def abstract(tree):
-    """ShapeDtypeStruct leaves on the first device, keeping the container types (optax NamedTuples)."""
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    """ShapeDtypeStruct leaves on this process's first device, keeping the container types (optax NamedTuples):
+    with several processes each restores its own copy (train/steps.py's Placement then replicates it)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=device), tree)
 
 

@@ -4,6 +4,8 @@
     python -m train.run --data data/duckietown_sim --init random --preset cpu --out runs/cpu
     python -m train.run --data data/duckietown_sim --init random --arch cnn24 --preset cpu --out runs/cpu_cnn24
     python -m train.run --out runs/train --resume
+    python -m train.run --data data/duckietown_sim --init random --preset cpu --batch-size 4 --out runs/mp \
+        --coordinator 127.0.0.1:29500 --num-processes 2 --process-id 0     # and --process-id 1 beside it
 
 --init: a backbone directory (python -m convert.dino_to_flax: a ViT or a ResNet-50 cut), `random` (--arch vit,
 cnn24 or cnn32; default vit), or a run directory (its exported model: backbone and head). A CNN backbone's
@@ -24,6 +26,12 @@ torn last line is dropped with a warning), and every checkpoint orbax holds: a d
 checkpoints/damaged/ and the run continues from the newest intact one (the best of the phase, or the previous
 phase's best, restarting the phase), saying which; none intact is refused. Storage errors during the run (a full
 disk, orbax or OS errors) are one line, exit 2, and keep the checkpoints written before.
+
+Several processes (one per host, or per GPU): --coordinator HOST:PORT --num-processes N --process-id I in each, or
+--distributed on a TPU VM slice, or nothing under SLURM's srun (train/distributed.py). Each process prepares its
+rows of every global batch, the results equal one process's on as many devices, process 0 writes the run's files,
+orbax checkpoints are written by all, and a dead process ends the others with one line, exit 3
+(train/peer_watch.py), within --coordinator-timeout seconds.
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ import numpy as np
 
 from tqdm import tqdm
 
-from train import checkpoints, plots, run_config, run_lock, run_metrics, steps
+from train import checkpoints, distributed, peer_watch, plots, run_config, run_lock, run_metrics, steps
 from train.scoring import evaluate
 from train.datasets import augment
 from train.datasets import voc as voc_dataset
@@ -54,7 +62,7 @@ from vitjax.execution import Execution
 from vitjax.resolution import check_resolution
 
 REFUSED = (run_config.ConfigError, voc_dataset.DatasetError, store.CheckpointFormatError, run_metrics.MetricsError,
-           run_lock.RunInUse)
+           run_lock.RunInUse, distributed.DistributedError)
 
 
 def _check_arch(cfg: run_config.RunConfig, config, where) -> None:
@@ -242,11 +250,11 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
                    disable=not sys.stderr.isatty())  # logs get the per-epoch line below
         t0, losses = time.perf_counter(), []
         batches = loader.train_epoch(data["train"], cfg.resolution, cfg.batch_size, (cfg.seed, phase_index), epoch,
-                                     cfg.epoch_size)
+                                     cfg.epoch_size, rows=place.rows(cfg.batch_size))
         for i, (images, labels) in enumerate(batches):
             if kill_at is not None and offset + (epoch - 1) * n_steps + i == kill_at:
                 os.kill(os.getpid(), signal.SIGKILL)  # tests: die mid-epoch, mid-phase
-            state, m = step(state, *place.batch(images, labels))
+            state, m = step(state, *place.local_batch(cfg.batch_size, images, labels))
             losses.append(m["loss"])
             bar.update(1)
             if i % 10 == 0:  # reading the loss syncs with the device: not every step
@@ -264,8 +272,9 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
               f"mAcc {val['macc']:.4f}, mIoU {val['miou']:.4f}, F1 {val['f1']:.4f}, "
               f"{record['step_s'] * 1e3:.0f} ms/step", file=sys.stderr)
         log.append(record)
-        ck.save(epoch, state, val["macc"])
-        write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
+        ck.save(epoch, state, val["macc"])  # every process: orbax coordinates them
+        if distributed.is_main():
+            write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
     best = ck.best_epoch
     if best is None:
         raise checkpoints.CheckpointError(f"{ck.directory} holds no checkpoint with its validation score")
@@ -273,6 +282,19 @@ def _train_phase(ck, phase, phase_index, cfg, model_cfg, params, data, loader, p
     best_metrics = next((r for r in log.records if r["phase"] == phase and r["epoch"] == best),
                         {"phase": phase, **ck.best_metrics()})  # metrics.jsonl lost: orbax's copy
     return jax.device_get(best_state["params"]), best_metrics
+
+
+def write_start(cfg, info, log, aside, start, warnings, resumed: bool) -> None:
+    """What a run writes once every check passed (process 0): the warnings, config.json, damaged checkpoints set
+    aside, metrics.jsonl cut back to the checkpoints kept."""
+    out = Path(cfg.out)
+    for warning in log.warnings + warnings:
+        print(f"train.run: warning: {warning}", file=sys.stderr)
+    if not resumed:
+        run_config.write(cfg, info)
+    for phase, epoch in aside:
+        checkpoints.set_aside(out / "checkpoints" / phase, epoch, out)
+    log.keep_until(start)
 
 
 def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
@@ -301,20 +323,22 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
     if not resumed and ((out / "checkpoints").exists() or (out / "metrics.jsonl").exists()):
         raise run_config.ConfigError(f"--out {out} holds the checkpoints or metrics of a run without its config.json; "
                                      "choose another --out")
-    log = run_metrics.Metrics(out / "metrics.jsonl")
+    log = run_metrics.Metrics(out / "metrics.jsonl", write=distributed.is_main())
     start, aside, warnings = {p: 0 for p in cfg.phases}, [], []
     if resumed:
         check_same_run(out / "config.json", saved, info["model"])
         start, aside, warnings = resume_points(cfg, params)
-    # every check passed: from here on the run writes
-    for warning in log.warnings + warnings:
-        print(f"train.run: warning: {warning}", file=sys.stderr)
-    if not resumed:
-        run_config.write(cfg, info)
-    for phase, epoch in aside:
-        checkpoints.set_aside(out / "checkpoints" / phase, epoch, out)
-    log.keep_until(start)
     place = steps.Placement.create(cfg.batch_size)
+    if distributed.process_count() > 1 and place.mesh is None:
+        raise run_config.ConfigError(f"--batch-size {cfg.batch_size} is not a multiple of the {jax.device_count()} "
+                                     f"devices of the run's {distributed.process_count()} processes")
+    # every check passed (in every process): from here on process 0 writes the run's files
+    distributed.barrier("train.run checked")
+    if distributed.is_main():
+        write_start(cfg, info, log, aside, start, warnings, resumed)
+    else:
+        log.keep_until(start)  # in memory only
+    distributed.barrier("train.run started")
     if jax.device_count() > 1 and place.mesh is None:
         print(f"train.run: warning: {jax.device_count()} devices but --batch-size {cfg.batch_size} is not a "
               "multiple of their count: training on one device", file=sys.stderr)
@@ -323,13 +347,21 @@ def run(cfg: run_config.RunConfig, kill_at=None, resumed: bool = False) -> dict:
         for index, phase in enumerate(cfg.phases):
             params, best = train_phase(phase, index, cfg, model_cfg, params, data, loader, place, log, kill_at,
                                        start[phase])
-            _export(out, params, model_cfg, class_names, cfg, {"run": str(out), "phase": phase, "epoch": best["epoch"],
-                                                               "val_macc": best["val_macc"], "init": source})
-        test, shown = evaluate(jax.device_put(params), model_cfg, data["test"], cfg.resolution, loader, place,
+            record = {"run": str(out), "phase": phase, "epoch": best["epoch"], "val_macc": best["val_macc"],
+                      "init": source}
+            if distributed.process_count() == 1:
+                _export(out, params, model_cfg, class_names, cfg, record)
+        if distributed.process_count() > 1 and distributed.is_main():
+            # once, after the last phase: a write by process 0 alone advances its orbax operation counter only,
+            # and the processes' counters must agree while checkpoints are still being written together
+            _export(out, params, model_cfg, class_names, cfg, record)
+        test, shown = evaluate(place.state(params), model_cfg, data["test"], cfg.resolution, loader, place,
                                cfg.batch_size, keep=6)
     finally:
         loader.close()
     test |= {"split": "test", "resolution": cfg.resolution, "phase": best["phase"], "epoch": best["epoch"]}
+    if not distributed.is_main():
+        return test
     write_whole(out / "test_metrics.json", lambda path: path.write_text(json.dumps(test, indent=2) + "\n"))
     write_whole(out / "predictions.png", lambda path: plots.predictions(shown, path))
     write_whole(out / "curves.png", lambda path: plots.curves(log.records, path))
@@ -343,14 +375,20 @@ def _storage_message(e: OSError) -> str:
 
 
 def main(argv=None) -> int:
-    args = run_config.parser(__doc__).parse_args(argv)
+    parser = run_config.parser(__doc__)
+    distributed.add_flags(parser)
+    args = parser.parse_args(argv)
+    if distributed.requested(args) and not peer_watch.watched():
+        return peer_watch.watch("train.run", argv)  # a dead peer: one line, not an abort's page
+    peer_watch.exit_with_watcher()
     checkpoints.quiet_orbax_leftovers()
     try:
+        distributed.initialize(args)
         if args.resume and not Path(args.out).is_dir():
             raise run_config.ConfigError(f"--resume: {Path(args.out) / 'config.json'} does not exist "
                                          "(nothing to resume)")
         # the lock comes first: the "already holds a run" check and everything after it see one process only
-        with run_lock.hold(args.out, create=not args.resume):
+        with distributed.hold_run_lock(args.out, create=not args.resume, command="train.run"):
             cfg = run_config.resolve(args)
             test = run(cfg, args.kill_at_step, resumed=args.resume)
     except REFUSED as e:
@@ -359,6 +397,8 @@ def main(argv=None) -> int:
     except OSError as e:  # storage: a full disk, a read-only or vanished directory
         print(f"train.run: error: {_storage_message(e)}", file=sys.stderr)
         return EXIT_REFUSED
+    if not distributed.is_main():
+        return 0
     print(f"test ({test['patches']} patches at {test['resolution']}, best {test['phase']} epoch {test['epoch']}): "
           f"mIoU {test['miou']:.4f} mAcc {test['macc']:.4f} F1 {test['f1']:.4f}")
     return 0

@@ -33,8 +33,9 @@ def _record(raw: bytes):
 
 
 class Metrics:
-    def __init__(self, path: Path):
-        self.path = Path(path)
+    def __init__(self, path: Path, write: bool = True):
+        """write False: records are kept in memory only (the processes of a multi-process run but process 0)."""
+        self.path, self.write = Path(path), write
         self.records, self.warnings, self._dirty = [], [], False
         try:
             data = self.path.read_bytes()
@@ -66,6 +67,8 @@ class Metrics:
         if kept == self.records and not self._dirty:
             return
         self.records = kept
+        if not self.write:
+            return
         text = "".join(json.dumps(r) + "\n" for r in self.records)
 
         def synced(tmp: Path) -> None:  # on the disk before it replaces the file
@@ -78,6 +81,9 @@ class Metrics:
         self._dirty = False
 
     def append(self, record: dict) -> None:
+        if not self.write:
+            self.records.append(record)
+            return
         line = (json.dumps(record) + "\n").encode()
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:

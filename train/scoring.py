@@ -24,11 +24,11 @@ def evaluate(params, config, split, resolution: int, loader, place, batch_size: 
     cm, total, count, shown = np.zeros((c, c), np.int64), 0.0, 0, []
     for images, labels in loader.eval_batches(split, resolution, batch_size):
         out = eval_step(params, *place.batch(images, labels))
-        cm += np.asarray(out["cm"], np.int64)
-        total += float(out["nll"])
-        count += int(out["count"])
+        cm += place.fetch(out["cm"]).astype(np.int64)
+        total += float(place.fetch(out["nll"]))
+        count += int(place.fetch(out["count"]))
         if len(shown) < keep:
-            shown += list(zip(images, labels, np.asarray(out["pred"])))[: keep - len(shown)]
+            shown += list(zip(images, labels, place.fetch(out["pred"])))[: keep - len(shown)]
     iou = [None if v != v else v for v in metrics.per_class(cm)["iou"]]  # NaN (absent class) -> None: valid JSON
     result = metrics.scores(cm) | {"loss": total / max(count, 1), "patches": int(cm.sum()), "iou_per_class": iou}
     return (result, shown) if keep else result

@@ -20,7 +20,10 @@ Loss: NLL of the per-patch log-softmax, mean over every patch of the batch whose
 (torch.nn.NLLLoss(ignore_index=-1)).
 
 With more than one device, `Placement` shards the batch over a ("data",) mesh and replicates the state; jit
-inserts the gradient all-reduce. The result equals the single-device one (tests/test_train_steps.py).
+inserts the gradient all-reduce. The result equals the single-device one (tests/test_train_steps.py). With several
+processes (train/distributed.py) the mesh spans every process's devices: each process prepares only `rows` of a
+global training batch (`local_batch` assembles the global array from them), while evaluation batches, small, are
+prepared whole by every process (`batch`); tests/test_multiprocess.py checks 2 processes x 2 devices against 1 x 4.
 """
 
 from __future__ import annotations
@@ -136,15 +139,52 @@ class Placement:
     def num_devices(self) -> int:
         return 1 if self.mesh is None else self.mesh.size
 
+    @property
+    def multiprocess(self) -> bool:
+        return self.mesh is not None and jax.process_count() > 1
+
     def state(self, tree):
+        """Replicated on every device. With several processes `tree` must be the same in each (host copies: a
+        restored checkpoint sits on one local device)."""
         if self.mesh is None:
             return jax.device_put(tree)
+        if self.multiprocess:
+            tree = jax.tree.map(np.asarray, tree)
         return jax.device_put(tree, NamedSharding(self.mesh, P()))
 
+    def rows(self, batch_size: int) -> slice:
+        """The rows of a global batch of `batch_size` that this process's devices hold (all of them with one)."""
+        if not self.multiprocess:
+            return slice(0, batch_size)
+        held = NamedSharding(self.mesh, P("data")).addressable_devices_indices_map((batch_size,)).values()
+        start, stop = min(i[0].start for i in held), max(i[0].stop for i in held)
+        if stop - start != batch_size * jax.local_device_count() // self.mesh.size:
+            raise ValueError(f"this process's devices hold rows that are not contiguous in the mesh ({start}:{stop})")
+        return slice(start, stop)
+
+    def local_batch(self, batch_size: int, *arrays):
+        """This process's `rows(batch_size)` of each array -> the global batch, sharded over every device."""
+        if not self.multiprocess:
+            return self.batch(*arrays)
+        sharding = NamedSharding(self.mesh, P("data"))
+        return tuple(jax.make_array_from_process_local_data(sharding, a, (batch_size, *a.shape[1:]))
+                     for a in arrays)
+
     def batch(self, *arrays):
-        """Shard the leading (batch) axis over the mesh; an eval batch not divisible by it stays replicated."""
+        """Whole arrays (the same in every process): the leading (batch) axis sharded over the mesh; an eval batch
+        not divisible by it stays replicated."""
         if self.mesh is None:
             return tuple(jax.device_put(a) for a in arrays)
         n = self.mesh.size
         spec = lambda a: P("data") if a.shape[0] % n == 0 else P()  # noqa: E731
+        if self.multiprocess:  # each process places only the shards of its own devices
+            return tuple(jax.make_array_from_callback(a.shape, NamedSharding(self.mesh, spec(a)),
+                                                      lambda index, a=a: a[index]) for a in arrays)
         return tuple(jax.device_put(a, NamedSharding(self.mesh, spec(a))) for a in arrays)
+
+    def fetch(self, array) -> np.ndarray:
+        """A result on the host, whole (gathered from every process when it is sharded over several)."""
+        if self.multiprocess and not array.is_fully_replicated:
+            from jax.experimental import multihost_utils
+            return np.asarray(multihost_utils.process_allgather(array, tiled=True))
+        return np.asarray(array)

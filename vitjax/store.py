@@ -15,6 +15,7 @@ process-wide before orbax first runs (`quiet_orbax_leftovers`), so the one-line 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -125,6 +126,31 @@ def owner(fmt: Format) -> atomic_dir.Owner:
                                       lambda record: record.get("format") == fmt.name, ("params", fmt.record_file))
 
 
+@contextlib.contextmanager
+def this_process_alone():
+    """orbax's context for a file one process writes or reads by itself: with several JAX processes
+    (jax.distributed), orbax would otherwise wait for all of them at its barriers. orbax 0.12's save also checks
+    that every process names the same directory with a collective over all processes, whatever the active ones:
+    that check is skipped here, where only this process takes part."""
+    import orbax.checkpoint as ocp
+
+    me = jax.process_index()
+    context = ocp.v1.Context()
+    context.multiprocessing.primary_host, context.multiprocessing.active_processes = me, {me}
+    if jax.process_count() == 1:
+        with context:
+            yield
+        return
+    from orbax.checkpoint.experimental.v1._src.saving import execution
+    check = execution._check_directory_consistency
+    execution._check_directory_consistency = lambda directory: None
+    try:
+        with context:
+            yield
+    finally:
+        execution._check_directory_consistency = check
+
+
 def save(out_dir, params, fmt: Format, record: dict, *, overwrite: bool = False) -> Path:
     """Write `params` and the record (format fields added) to `out_dir` atomically; returns the directory."""
     import orbax.checkpoint as ocp
@@ -134,7 +160,8 @@ def save(out_dir, params, fmt: Format, record: dict, *, overwrite: bool = False)
     record = {"format": fmt.name, "format_version": fmt.version, **record}
     try:
         with atomic_directory(out_dir, overwrite=overwrite, owner=owner(fmt)) as tmp:
-            ocp.v1.save(tmp / "params", host)
+            with this_process_alone():
+                ocp.v1.save(tmp / "params", host)
             (tmp / fmt.record_file).write_text(json.dumps(record, indent=2) + "\n")
     except atomic_dir.OutputRefused as e:
         raise OutputRefused(str(e)) from None
@@ -194,7 +221,8 @@ def load_params(directory, fmt: Format, expected: dict):
         raise CheckpointFormatError(f"cannot read {directory / 'params'}: {problem}")
     quiet_orbax_leftovers()  # a damaged data file: the error below is the only line, also at exit
     try:
-        params = ocp.v1.load((directory / "params").absolute())  # orbax wants absolute paths; numpy leaves
+        with this_process_alone():
+            params = ocp.v1.load((directory / "params").absolute())  # orbax wants absolute paths; numpy leaves
     except Exception as e:  # orbax raises many types for a damaged checkpoint; report it on one line
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointFormatError(f"cannot read {directory / 'params'}: {first}") from None

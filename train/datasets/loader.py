@@ -66,15 +66,19 @@ class Loader:
         self.pool = concurrent.futures.ThreadPoolExecutor(max(1, workers), thread_name_prefix="augment")
         self.ahead = ahead
 
-    def train_epoch(self, split, resolution, batch_size, seed, epoch, epoch_size, cfg=aug.AugmentConfig()):
-        """epoch_size // batch_size full batches (a last partial batch is dropped). seed: int or tuple of ints."""
+    def train_epoch(self, split, resolution, batch_size, seed, epoch, epoch_size, cfg=aug.AugmentConfig(),
+                    rows: slice | None = None):
+        """epoch_size // batch_size full batches (a last partial batch is dropped). seed: int or tuple of ints.
+        rows: only these rows of every batch (one process's share of a multi-process run), the same samples and
+        augmentations as in the whole batch."""
         idx = epoch_indices(len(split), seed, epoch, epoch_size)
         n = (epoch_size // batch_size) * batch_size
+        keep = set(range(batch_size)[rows or slice(None)])
         jobs = [
             (lambda i=int(i), k=k: _train_sample(split, i, resolution, seed, epoch, k, cfg))
-            for k, i in enumerate(idx[:n])
+            for k, i in enumerate(idx[:n]) if k % batch_size in keep
         ]
-        return batched(self.pool, jobs, batch_size, self.ahead)
+        return batched(self.pool, jobs, len(keep), self.ahead)
 
     def eval_batches(self, split, resolution, batch_size):
         """Every sample once, in file order; the last batch may be smaller."""

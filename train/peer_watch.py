@@ -1,0 +1,101 @@
+"""One line, not an abort's page, when another process of a multi-process run dies.
+
+    return peer_watch.watch("train.run", argv)   # in main(), when train/distributed.py's flags ask for processes
+
+JAX's coordination service aborts every surviving process once one stops sending heartbeats (after
+--coordinator-timeout seconds): absl's fatal log, a "Check failure stack trace" and SIGABRT, from C++, where
+Python cannot catch it. So the command runs itself once more as a child (same interpreter, same arguments, with
+distributed.SUPERVISED_ENV set) and passes its stdout and stderr through line by line, holding back only the
+coordination service's own log lines, gloo's connection notes and the abort's stack trace (the lines that follow a
+service error are held until the child ends: passed on unless the abort came). A child that
+ends in that abort becomes one line on stderr and exit code EXIT_PEER_LOST; any other exit status is the child's.
+SIGINT and SIGTERM are passed on to the child.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from cli.exit_codes import EXIT_PEER_LOST
+from train.distributed import SUPERVISED_ENV
+
+# absl/glog lines ("F1223 21:38:15.414996 3501 client.h:80] ...") of the distributed runtime's own files
+SERVICE_LOG = re.compile(r"^[IWEF]\d{4} [\d:.]+\s+\d+ (coordination_service\w*|client|distributed\w*|"
+                         r"preemption\w*|grpc\w*)\.(cc|h):\d+\]")
+FATAL = re.compile(r"^F\d{4} .*Terminating process because the JAX distributed service detected fatal errors")
+NOISE = re.compile(r"^\[Gloo\] ")
+
+
+def watched() -> bool:
+    """Is this process the watched child (or must it run as it is)?"""
+    return os.environ.get(SUPERVISED_ENV) == "1"
+
+
+def exit_with_watcher() -> None:
+    """In the watched child: end when the watcher dies (SIGKILL included), never live on as an orphan."""
+    if not watched():
+        return
+    parent = os.getppid()
+
+    def poll():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(EXIT_PEER_LOST)
+
+    threading.Thread(target=poll, daemon=True, name="watcher-alive").start()
+
+
+def _child_env() -> dict:
+    return dict(os.environ, **{SUPERVISED_ENV: "1", "PYTHONUNBUFFERED": "1"})
+
+
+def _reason(line: str) -> str:
+    """The status of the fatal line ("UNAVAILABLE: The following tasks are unhealthy ..."), short."""
+    status = line.split("absl::Status: ", 1)[-1].strip() if "absl::Status: " in line else ""
+    return status[:200] or "another process stopped"
+
+
+def _pass_stdout(stream) -> None:
+    for line in stream:  # gloo prints its connection notes to stdout
+        if not NOISE.match(line):
+            sys.stdout.write(line)
+            sys.stdout.flush()
+
+
+def watch(module: str, argv) -> int:
+    """Run `python -m module argv` as a watched child; its exit status, or EXIT_PEER_LOST after the abort."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    child = subprocess.Popen([sys.executable, "-m", module, *argv], env=_child_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, errors="replace", bufsize=1)
+    out = threading.Thread(target=_pass_stdout, args=(child.stdout,), daemon=True, name="stdout")
+    out.start()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, _frame: child.send_signal(s))
+    fatal, trouble = None, None  # trouble: lines held since the service logged an error (its continuation lines)
+    for line in child.stderr:
+        if FATAL.match(line):
+            fatal = line  # what follows is the status's continuation and the stack trace
+        if fatal is not None or NOISE.match(line):
+            continue
+        if SERVICE_LOG.match(line):
+            if line[0] in "EF" and trouble is None:
+                trouble = []
+            continue
+        if trouble is not None:
+            trouble.append(line)
+        else:
+            sys.stderr.write(line)
+    sys.stderr.writelines(trouble if fatal is None and trouble else [])  # no abort came: they were the child's
+    code = child.wait()
+    out.join()
+    if fatal is None:
+        return code if code >= 0 else 128 - code  # a signal: as a shell reports it
+    print(f"{module}: error: the run's processes lost one of them (JAX distributed service: {_reason(fatal)}); "
+          "see the other processes' logs", file=sys.stderr)
+    return EXIT_PEER_LOST
