@@ -16,6 +16,7 @@ the README is left as written. Blocks and their sources:
     ssl          results/ssl_vs_random.json  python -m train.pretrain.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
+    multiprocess results/multiprocess.json   python -m train.bench_processes --json results/multiprocess.json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -243,6 +244,22 @@ def train_steps(results: Path) -> str:
     return (" ".join(out) + f" Measured on a {describe(rec['machine'])}. " + origin({"train_steps.json": rec}))
 
 
+def multiprocess(results: Path) -> str:
+    """The README's multi-process throughput sentence: 1 process x N devices against 2 x N/2 (CPU, loopback)."""
+    rec = load(results, "multiprocess.json")
+    try:
+        one, two = rec["rows"]
+        text = (f"Throughput per device on {rec['devices']} simulated CPU devices (`train.bench_processes`: "
+                f"train.pretrain's tiny loopback configuration, total batch {rec['batch_size']}): 1 process x "
+                f"{one['devices_per_process']} devices {one['steps_per_s_per_device']:.3f} steps/s per device, "
+                f"{two['processes']} processes x {two['devices_per_process']} devices (gloo over 127.0.0.1) "
+                f"{two['steps_per_s_per_device']:.3f}, {rec['ratio']:.0%} of one process's.")
+    except (KeyError, ValueError, TypeError) as e:
+        raise ResultsError(f"results/multiprocess.json lacks {e} (write it with python -m train.bench_processes "
+                           "--json)") from None
+    return text + f" Measured on a {describe(rec['machine'])}. " + origin({"multiprocess.json": rec})
+
+
 def sim_preset(results: Path) -> str:
     """The closed-loop driver's recipe: training time and test scores of the --preset sim run."""
     rec = load(results, "sim_preset.json")
@@ -371,7 +388,8 @@ def profile(results: Path) -> str:
 
 
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
-          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile}
+          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
+          "multiprocess": multiprocess}
 
 
 def wrap(block: str) -> str:

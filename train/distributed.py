@@ -131,9 +131,14 @@ def everyone(ok: bool) -> bool:
 
 def barrier(name: str) -> None:
     """Wait for every process to get here (after process 0 wrote what the others then read)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+    if jax.process_count() == 1:
+        return
+    from jax.experimental import multihost_utils
+    try:
         multihost_utils.sync_global_devices(name)
+    except Exception as e:  # a process that stopped before it (a refusal of its own) times the barrier out
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise DistributedError(f"the run's processes did not all reach {name!r}: {first[:200]}") from None
 
 
 @contextlib.contextmanager

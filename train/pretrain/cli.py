@@ -4,6 +4,8 @@
     python -m train.pretrain --frames sim:600 --init random --preset cpu --out runs/dino_sim        # the simulator
     python -m train.pretrain --frames logs/ --init runs/dino_vits8_3 --out runs/dino_logs     # DINO's own settings
     python -m train.pretrain --out runs/dino_cpu --resume
+    python -m train.pretrain --frames data/duckietown_sim/train/JPEGImages --init random --preset cpu --out runs/dino_mp \
+        --coordinator 127.0.0.1:29500 --num-processes 2 --process-id 0     # and --process-id 1 beside it
     python -m train.pretrain --frames sim:600 --init random --preset cpu --patch-loss-weight 1 --out runs/ibot_sim
     python -m train.run --data data/duckietown_sim --init runs/dino_cpu/backbone --preset cpu --out runs/ssl
 
@@ -28,6 +30,10 @@ line on stderr and exit code 2; --out belongs to one process at a time (train/ru
 run as it was started: config.json keeps a second copy of the settings that shape the results ("started_with"), and
 a setting edited since is refused naming the field (train/pretrain/config.py). What the video decoders print while
 the frames are read (FFmpeg's "moov atom not found") is dropped when the frames are refused: the one line says it.
+Several processes (TPU pod slice, GPU hosts): train/distributed.py's flags, as for train.run; every process reads the
+frames and crops only its rows of each global batch, the weights equal one process's on as many devices, process 0
+writes the outputs, and a dead process ends the others with one line, exit 3 (README "Pretraining on a TPU pod or
+a GPU cluster").
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim.client import SimError
-from train import checkpoints, plots, run_lock
+from train import checkpoints, distributed, peer_watch, plots, run_lock
 from train.pretrain import config as pretrain_config
 from train.pretrain import dino_step, multicrop, patch_masks, sim_frames
 from train.pretrain import frames as frame_source
@@ -63,7 +69,7 @@ from vitjax.execution import Execution
 
 PHASE = "dino"  # metrics.jsonl's phase of every record
 REFUSED = (pretrain_config.ConfigError, frame_source.FrameSourceError, store.CheckpointFormatError,
-           run_metrics.MetricsError, run_lock.RunInUse, OutputRefused, SimError)
+           run_metrics.MetricsError, run_lock.RunInUse, OutputRefused, SimError, distributed.DistributedError)
 CURVES = ("loss", "teacher_temp", "momentum", "lr", "weight_decay")
 PATCH_CURVES = ("cls_loss", "patch_loss")  # the two terms, with the patch loss
 
@@ -120,15 +126,18 @@ def iterations_per_epoch(cfg, n_frames: int) -> int:
     return size // cfg.batch_size
 
 
-def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig, patch: int):
+def epoch_batches(pool_loader, frames, cfg, epoch: int, niter: int, crops: multicrop.MultiCropConfig, patch: int,
+                  rows: slice | None = None):
     """The epoch's batches (global (B, 2, G, G, 3), local (B, L, l, l, 3)[, masks (B, 2, G/8, G/8) with the patch
     loss]): frames in the order permutation(seed, epoch) (DINO's shuffled sampler, drop_last), crops and masks from
-    sample_rng(seed, epoch, k)."""
+    sample_rng(seed, epoch, k). rows: only these rows of every batch (one process's share of a multi-process run:
+    the same frames and crops as in the whole batch)."""
     order = np.random.default_rng([cfg.seed, epoch]).permutation(len(frames))[: niter * cfg.batch_size]
     masks = mask_config(cfg)
+    keep = set(range(cfg.batch_size)[rows or slice(None)])
     jobs = [(lambda k=k, i=int(i): sample(frames[i], multicrop.sample_rng(cfg.seed, epoch, k), crops, masks, patch))
-            for k, i in enumerate(order)]
-    return loader_lib.batched(pool_loader.pool, jobs, cfg.batch_size, pool_loader.ahead)
+            for k, i in enumerate(order) if k % cfg.batch_size in keep]
+    return loader_lib.batched(pool_loader.pool, jobs, len(keep), pool_loader.ahead)
 
 
 def write_curves(out: Path, records: list[dict]) -> None:
@@ -177,7 +186,7 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
     abstract = checkpoints.abstract(jax.eval_shape(lambda p: dino_step.init_state(p, model), params))
     if not resumed and (out / "checkpoints").exists():
         raise pretrain_config.ConfigError(f"--out {out} holds checkpoints without a config.json; choose another --out")
-    log = run_metrics.Metrics(out / "metrics.jsonl")
+    log = run_metrics.Metrics(out / "metrics.jsonl", write=distributed.is_main())
     ck = LatestCheckpoint(out / "checkpoints")
     try:
         start = ck.latest_epoch if resumed else 0
@@ -185,12 +194,17 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
             raise pretrain_config.ConfigError(f"{out / 'config.json'}: field 'epochs' is {cfg.epochs}, but the "
                                               f"checkpoints hold epoch {start} (edited?)")
         state = ck.load(start, abstract) if start else dino_step.init_state(params, model)
-        for warning in log.warnings:
-            print(f"train.pretrain: warning: {warning}", file=sys.stderr)
-        if not resumed:
-            pretrain_config.write(cfg, out)
-        log.keep_until({PHASE: start})
         place = Placement.create(cfg.batch_size)
+        if distributed.process_count() > 1 and place.mesh is None:
+            raise pretrain_config.ConfigError(f"--batch-size {cfg.batch_size} is not a multiple of the "
+                                              f"{jax.device_count()} devices of the run's processes")
+        distributed.barrier("train.pretrain checked")  # every process has read --out: process 0 writes now
+        if distributed.is_main():
+            for warning in log.warnings:
+                print(f"train.pretrain: warning: {warning}", file=sys.stderr)
+            if not resumed:
+                pretrain_config.write(cfg, out)
+        log.keep_until({PHASE: start})
         state = place.state(state)
         step = dino_step.make_dino_step(model, clip_grad=cfg.clip_grad,
                                         execution=Execution(compute_dtype="bfloat16") if cfg.bf16 else None)
@@ -201,13 +215,14 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
                 t0, losses = time.perf_counter(), []
                 bar = tqdm(total=niter, desc=f"dino {epoch + 1}/{cfg.epochs}", unit="step", leave=False,
                            disable=not sys.stderr.isatty())
-                batches = epoch_batches(pool, frames, cfg, epoch, niter, crops, vit_cfg.patch_size)
+                batches = epoch_batches(pool, frames, cfg, epoch, niter, crops, vit_cfg.patch_size,
+                                        place.rows(cfg.batch_size))
                 for i, batch in enumerate(batches):
                     it = epoch * niter + i
                     if kill_at is not None and it == kill_at:
                         os.kill(os.getpid(), signal.SIGKILL)  # tests: die mid-epoch
                     hyper = dino_step.hyper_arrays(sched.at(it), jax.random.fold_in(drop_key, it))
-                    global_crops, local_crops, *masks = place.batch(*batch)
+                    global_crops, local_crops, *masks = place.local_batch(cfg.batch_size, *batch)
                     state, m = step(state, global_crops, local_crops, hyper, *masks)
                     losses.append(m)
                     bar.update(1)
@@ -231,13 +246,14 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
                       + (f" (CLS {means['cls_loss']:.4f}, patch {means['patch_loss']:.4f})" if "patch_loss" in means
                          else ""), file=sys.stderr)
                 log.append(record)
-                ck.save(epoch + 1, state)
-                write_curves(out, log.records)
+                ck.save(epoch + 1, state)  # every process: orbax coordinates them
+                if distributed.is_main():
+                    write_curves(out, log.records)
         finally:
             pool.close()
     finally:
         ck.close()
-    written = export(out, state, model, cfg, cfg.epochs, source)
+    written = export(out, state, model, cfg, cfg.epochs, source) if distributed.is_main() else []
     return {"epochs": cfg.epochs, "loss": log.records[-1]["loss"] if log.records else None, "written": written,
             "frames": len(frames), "steps": cfg.epochs * niter}
 
@@ -282,19 +298,28 @@ def _ours_or_empty(resume: bool):
 
 
 def main(argv=None) -> int:
-    args = pretrain_config.parser(__doc__).parse_args(argv)
+    parser = pretrain_config.parser(__doc__)
+    distributed.add_flags(parser)
+    args = parser.parse_args(argv)
+    if distributed.requested(args) and not peer_watch.watched():
+        return peer_watch.watch("train.pretrain", argv)  # a dead peer: one line, not an abort's page
+    peer_watch.exit_with_watcher()
     checkpoints.quiet_orbax_leftovers()
     out = Path(args.out)
     try:
+        distributed.initialize(args)
         if args.resume and not (out / "config.json").is_file():
             raise pretrain_config.ConfigError(f"--resume: {out / 'config.json'} does not exist (nothing to resume)")
         inputs = [("--frames", args.frames)] if args.frames and sim_frames.frame_count(args.frames) is None else []
         check_output(out, overwrite=True, owner=_ours_or_empty(args.resume), inputs=inputs, flag="--out")
-        with run_lock.hold(out, create=not args.resume, command="train.pretrain"):
+        with distributed.hold_run_lock(out, create=not args.resume, command="train.pretrain"):
             cfg = pretrain_config.resolve(args)
             source = cfg.frames
             if sim_frames.frame_count(source) is not None:  # --frames sim:N: rendered once into --out
-                source = sim_frames.ensure(source, out, cfg.seed)
+                if distributed.is_main():
+                    source = sim_frames.ensure(source, out, cfg.seed)
+                distributed.barrier("train.pretrain frames")
+                source = sim_frames.ensure(source, out, cfg.seed)  # rendered: only found, in the others
             with decoders_quiet_on_refusal():
                 frames = frame_source.read_frames(source, cfg.video_every)
             result = run(cfg, out, frames, args.resume, args.kill_at_step)
@@ -305,6 +330,8 @@ def main(argv=None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"train.pretrain: error: {where}{e.strerror or e}", file=sys.stderr)
         return EXIT_REFUSED
+    if not distributed.is_main():
+        return 0
     print(f"pretrained {result['epochs']} epochs ({result['steps']} steps on {result['frames']} frames), final loss "
           f"{result['loss']:.4f}; wrote {', '.join(str(out / w) for w in result['written'])}")
     return 0

@@ -90,7 +90,16 @@ ADDED_FIELDS = {"patch_loss_weight": 0.0, "mask_prob": 0.5, "mask_ratio": (0.1, 
 # 2-core CPU. Every field stays a flag: e.g. --epochs 30 for a longer run.
 PRESETS = {"cpu": {"blocks": 3, "out_dim": 4096, "head_hidden": 512, "bottleneck": 128, "epochs": 10,
                    "batch_size": 16, "warmup_epochs": 1, "global_size": 64, "local_size": 32,
-                   "local_crops_number": 4, "workers": 2}}
+                   "local_crops_number": 4, "workers": 2},
+           # dino-vits8: DINO's published ViT-S/8 settings (the dino_deitsmall8_300ep run of facebookresearch/dino:
+           # 300 epochs, total batch 1024, out_dim 65536 without a normalised last layer, teacher temperature
+           # 0.04 -> 0.07 over 30 epochs, 10 local crops, global crops' scale from 0.25, local ones' up to 0.25);
+           # the rest are this dataclass's defaults, main_dino.py's (--lr is per 256 images, scaled linearly). It
+           # needs a TPU pod slice or GPU hosts (README "Pretraining on a TPU pod or a GPU cluster").
+           "dino-vits8": {"blocks": 12, "out_dim": 65536, "norm_last_layer": False, "teacher_temp": 0.07,
+                          "warmup_teacher_temp_epochs": 30, "epochs": 300, "batch_size": 1024,
+                          "local_crops_number": 10, "global_crops_scale": (0.25, 1.0),
+                          "local_crops_scale": (0.05, 0.25)}}
 STARTED_WITH = "started_with"  # config.json's copy of the result-shaping settings (trained_with), for --resume
 SCHEMA = settings.Schema(PretrainConfig, prog="python -m train.pretrain", presets=PRESETS, added=ADDED_FIELDS,
                          info_keys=(STARTED_WITH,))  # checks the presets: a typo in one fails at import
