@@ -3,8 +3,10 @@ weights of 1 process x 4 devices, for train.run and train.pretrain; a killed and
 ends exactly where an uninterrupted one does; a process that dies ends the other within the coordinator timeout,
 with one line (train/peer_watch.py)."""
 
+import argparse
 import json
 import os
+import re
 import time
 
 import jax
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 
 from cli.exit_codes import EXIT_PEER_LOST
-from train import local_cluster
+from train import distributed, local_cluster
 from train.datasets import synthetic_voc
 from vitjax import segmenter, vit
 
@@ -89,19 +91,44 @@ def test_pretrain_two_processes_equal_one_and_resume_exactly(tmp_path):
     assert lines == [1, 2]
 
 
-def test_a_dead_process_ends_the_other_with_one_line(tmp_path):
+@pytest.mark.parametrize("dead", [1, 0])  # 0: the coordinator itself
+def test_a_dead_process_ends_the_other_with_one_line(tmp_path, dead):
     timeout = 5
     procs = launch("train.pretrain", ["--frames", FRAMES, "--out", tmp_path / "run", *PRETRAIN, "--epochs", "20",
                                       "--coordinator-timeout", timeout], 2, 2,
-                   extra=lambda i: ["--kill-at-step", "3"] if i == 1 else [])
-    code, _, err = finish(procs[1:])[0]
-    assert code == 137, err[-2000:]  # process 1 SIGKILLed itself mid-epoch
+                   extra=lambda i: ["--kill-at-step", "1"] if i == dead else [])
+    code, _, err = finish([procs[dead]])[0]
+    assert code == 137, err[-2000:]  # it SIGKILLed itself in its first epoch
     died = time.monotonic()
-    code, _, err = finish(procs[:1], timeout=120)[0]
+    code, _, err = finish([procs[1 - dead]], timeout=120)[0]
     took = time.monotonic() - died
-    print(f"the survivor exited {took:.1f} s after its peer died, with: {err.strip().splitlines()[-1]}")
-    assert code == EXIT_PEER_LOST
-    assert took < 6 * timeout  # the heartbeat timeout, then the abort, not a hang
     last = err.strip().splitlines()[-1]
+    print(f"process {1 - dead} exited {took:.1f} s after process {dead} died, with: {last}")
+    assert code == EXIT_PEER_LOST, err[-3000:]
+    assert took < 6 * timeout  # a failed collective, or the heartbeat timeout and the abort: not a hang
     assert last.startswith("train.pretrain: error: the run's processes lost one of them"), err[-3000:]
-    assert "Check failure" not in err and "Traceback" not in err and " @ " not in err
+    said = [line for line in err.splitlines() if not line.startswith(("dino ", "train.pretrain: warning"))]
+    assert said == [last], err[-3000:]  # one line: no traceback, no abort page
+
+
+@pytest.mark.parametrize("flags, said", [
+    (["--coordinator", "127.0.0.1:1234"], "go together"),
+    (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"], "is not HOST:PORT"),
+    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "must be in 0 .. --num-processes - 1"),
+    (["--coordinator-timeout", "0"], "--coordinator-timeout must be >= 1"),
+])
+def test_bad_process_flags_are_one_line(flags, said):
+    parser = argparse.ArgumentParser()
+    distributed.add_flags(parser)
+    with pytest.raises(distributed.DistributedError, match=re.escape(said)) as e:
+        distributed.check_flags(parser.parse_args(flags))
+    assert "\n" not in str(e.value)
+
+
+def test_one_process_without_flags_is_unchanged(monkeypatch):
+    monkeypatch.delenv("SLURM_STEP_NUM_TASKS", raising=False)
+    parser = argparse.ArgumentParser()
+    distributed.add_flags(parser)
+    assert not distributed.requested(parser.parse_args([]))
+    monkeypatch.setenv("SLURM_STEP_NUM_TASKS", "8")  # inside srun: JAX reads the processes from SLURM
+    assert distributed.requested(parser.parse_args([]))

@@ -24,11 +24,13 @@ import argparse
 import contextlib
 import os
 import socket
+import sys
 import zlib
 
 import jax
 import numpy as np
 
+from cli.exit_codes import EXIT_PEER_LOST
 from train import run_lock
 
 COORDINATOR_TIMEOUT_S = 60  # default of --coordinator-timeout: joining, and a silent peer declared dead
@@ -54,9 +56,9 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def slurm_tasks() -> int:
-    """SLURM's task count of this step (srun), 1 outside SLURM."""
+    """The task count of this SLURM step (set by srun only: a batch script's own shell is one process), else 1."""
     try:
-        return int(os.environ.get("SLURM_STEP_NUM_TASKS") or os.environ.get("SLURM_NTASKS") or 1)
+        return int(os.environ.get("SLURM_STEP_NUM_TASKS") or 1)
     except ValueError:
         return 1
 
@@ -98,6 +100,18 @@ def initialize(args: argparse.Namespace) -> None:
     except Exception as e:  # jaxlib raises XlaRuntimeError / ValueError with multi-line texts
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise DistributedError(f"cannot join the run's processes: {first[:300]}") from None
+
+
+def peer_lost(command: str, error: BaseException):
+    """A collective failed because another process went away (gloo: "Connection reset by peer"): one line, exit
+    EXIT_PEER_LOST at once. os._exit: a normal exit would wait at jax.distributed's shutdown barrier for the dead
+    process, then abort with a page of its own."""
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    print(f"{command}: error: the run's processes lost one of them ({first[:200]}); see the other processes' logs",
+          file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(EXIT_PEER_LOST)
 
 
 def process_count() -> int:

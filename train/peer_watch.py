@@ -28,6 +28,7 @@ from train.distributed import SUPERVISED_ENV
 # absl/glog lines ("F1223 21:38:15.414996 3501 client.h:80] ...") of the distributed runtime's own files
 SERVICE_LOG = re.compile(r"^[IWEF]\d{4} [\d:.]+\s+\d+ (coordination_service\w*|client|distributed\w*|"
                          r"preemption\w*|grpc\w*)\.(cc|h):\d+\]")
+RUNTIME_ERROR = re.compile(r"^[EF]\d{4} [\d:.]+\s+\d+ [\w.]+\.(cc|h):\d+\]")  # any C++ error line of the runtime
 FATAL = re.compile(r"^F\d{4} .*Terminating process because the JAX distributed service detected fatal errors")
 NOISE = re.compile(r"^\[Gloo\] ")
 
@@ -83,9 +84,9 @@ def watch(module: str, argv) -> int:
             fatal = line  # what follows is the status's continuation and the stack trace
         if fatal is not None or NOISE.match(line):
             continue
+        if RUNTIME_ERROR.match(line) and trouble is None:
+            trouble = []  # held from here: the abort may follow, and the error's continuation lines with it
         if SERVICE_LOG.match(line):
-            if line[0] in "EF" and trouble is None:
-                trouble = []
             continue
         if trouble is not None:
             trouble.append(line)

@@ -394,6 +394,10 @@ def main(argv=None) -> int:
     except REFUSED as e:
         print(f"train.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
+    except jax.errors.JaxRuntimeError as e:
+        if distributed.process_count() == 1:
+            raise
+        distributed.peer_lost("train.run", e)  # a collective whose other end died
     except OSError as e:  # storage: a full disk, a read-only or vanished directory
         print(f"train.run: error: {_storage_message(e)}", file=sys.stderr)
         return EXIT_REFUSED

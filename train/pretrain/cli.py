@@ -186,6 +186,11 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
     abstract = checkpoints.abstract(jax.eval_shape(lambda p: dino_step.init_state(p, model), params))
     if not resumed and (out / "checkpoints").exists():
         raise pretrain_config.ConfigError(f"--out {out} holds checkpoints without a config.json; choose another --out")
+    place = Placement.create(cfg.batch_size)
+    if distributed.process_count() > 1 and place.mesh is None:
+        raise pretrain_config.ConfigError(f"--batch-size {cfg.batch_size} is not a multiple of the "
+                                          f"{jax.device_count()} devices of the run's processes")
+    distributed.barrier("train.pretrain checked")  # every process has looked at --out: from here on it is written
     log = run_metrics.Metrics(out / "metrics.jsonl", write=distributed.is_main())
     ck = LatestCheckpoint(out / "checkpoints")
     try:
@@ -194,11 +199,6 @@ def run(cfg, out: Path, frames: list, resumed: bool, kill_at=None) -> dict:
             raise pretrain_config.ConfigError(f"{out / 'config.json'}: field 'epochs' is {cfg.epochs}, but the "
                                               f"checkpoints hold epoch {start} (edited?)")
         state = ck.load(start, abstract) if start else dino_step.init_state(params, model)
-        place = Placement.create(cfg.batch_size)
-        if distributed.process_count() > 1 and place.mesh is None:
-            raise pretrain_config.ConfigError(f"--batch-size {cfg.batch_size} is not a multiple of the "
-                                              f"{jax.device_count()} devices of the run's processes")
-        distributed.barrier("train.pretrain checked")  # every process has read --out: process 0 writes now
         if distributed.is_main():
             for warning in log.warnings:
                 print(f"train.pretrain: warning: {warning}", file=sys.stderr)
@@ -326,6 +326,10 @@ def main(argv=None) -> int:
     except REFUSED as e:
         print(f"train.pretrain: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
+    except jax.errors.JaxRuntimeError as e:
+        if distributed.process_count() == 1:
+            raise
+        distributed.peer_lost("train.pretrain", e)  # a collective whose other end died
     except OSError as e:
         where = f"{e.filename}: " if e.filename else ""
         print(f"train.pretrain: error: {where}{e.strerror or e}", file=sys.stderr)
