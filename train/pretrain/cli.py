@@ -316,10 +316,10 @@ def main(argv=None) -> int:
             cfg = pretrain_config.resolve(args)
             source = cfg.frames
             if sim_frames.frame_count(source) is not None:  # --frames sim:N: rendered once into --out
-                if distributed.is_main():
-                    source = sim_frames.ensure(source, out, cfg.seed)
+                if distributed.is_main():  # rendered by process 0; the others find them after the barrier
+                    sim_frames.ensure(source, out, cfg.seed)
                 distributed.barrier("train.pretrain frames")
-                source = sim_frames.ensure(source, out, cfg.seed)  # rendered: only found, in the others
+                source = sim_frames.ensure(source, out, cfg.seed)
             with decoders_quiet_on_refusal():
                 frames = frame_source.read_frames(source, cfg.video_every)
             result = run(cfg, out, frames, args.resume, args.kill_at_step)
