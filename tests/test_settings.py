@@ -329,7 +329,7 @@ def test_train_pretrain_reads_strictly_and_resumes_with_only_resumable_flags(tmp
     saved = json.loads(path.read_text())
     for edit, message in (({"hue": 0.7}, f"{path}: --hue must be in [0, 0.5], got 0.7 (edited?)"),
                           ({"epochs": "10"}, f"{path}: field 'epochs' is '10', not int (edited?)"),
-                          ({"preset": "gpu"}, f"{path}: field 'preset' is 'gpu', not one of 'cpu'")):
+                          ({"preset": "gpu"}, f"{path}: field 'preset' is 'gpu', not one of 'cpu', 'dino-vits8'")):
         path.write_text(json.dumps(saved | edit))
         with pytest.raises(ConfigError) as e:
             pretrain_config.resolve(_pretrain_args("--out", tmp_path, "--resume"))
