@@ -24,7 +24,7 @@ G = 30  # a 240 input's class map
 ASPECT = 4 / 3
 GROUND = controller.ControllerConfig(task="obstacles", form="ground")
 P = GROUND.ground
-LANE_LAW_ONLY = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=False))
+ROUND3 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=True, pass_near=0.35))  # opt-in
 _steer = jax.jit(controller.steer, static_argnums=(2, 3))
 
 
@@ -97,7 +97,7 @@ def test_speed_law_slows_for_what_cannot_be_passed(distance):
     """An obstacle in our lane and one in the other lane beside it: no pass, v follows the speed law (the lane
     law's alone: the swept arc's dodge is tested below)."""
     cm = lane_map(obstacles=[(distance, 0.0), (distance + 0.05, 0.265)])
-    _, out = drive(cm, config=LANE_LAW_ONLY)
+    _, out = drive(cm, config=GROUND)
     seen = float(out["obstacle_ahead_m"])
     assert seen == pytest.approx(distance, abs=0.05)
     assert not out["passing"]
@@ -133,8 +133,8 @@ def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
     straight on, slowing; the swept arc turns onto the nearest free arc, left (a right one would cross the white
     line), free as far as it looks."""
     cm = lane_map(obstacles=[(0.28, 0.0), (0.6, 0.265)])
-    _, without = drive(cm, config=LANE_LAW_ONLY)
-    _, out = drive(cm)
+    _, without = drive(cm, config=GROUND)
+    _, out = drive(cm, config=ROUND3)
     assert abs(float(without["curvature"])) < 0.2 and not out["passing"]
     assert float(out["curvature"]) > 1.0 and float(out["arc_clear_m"]) >= P.swept_need
     # the arc is free but for the edge of the view: the speed law reads its clearance, no longer the lane's
@@ -145,13 +145,13 @@ def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
 def test_an_object_that_left_the_view_still_blocks_the_arc():
     """A duck at the bottom of the view, 3 cm right of our path: one frame later, driven 4 cm, it is nearer than
     the camera sees, but remembered (phi's obstacle points) and still on the arc, so the robot stops short."""
-    phi, out = drive(lane_map(obstacles=[(0.16, -0.03)]), frames=1)
+    phi, out = drive(lane_map(obstacles=[(0.16, -0.03)]), frames=1, config=ROUND3)
     remembered = np.asarray(phi[7:]).reshape(2, -1)
     assert remembered[0].min() == pytest.approx(0.16, abs=0.03)
     phi = phi.at[4].set(0.04 / (P.speed_gain * P.period)).at[5].set(0.0)  # as if it drove 4 cm straight
-    _, after = _steer(lane_map(), phi, GROUND, ASPECT)  # the duck is out of view
+    _, after = _steer(lane_map(), phi, ROUND3, ASPECT)  # the duck is out of view
     assert float(after["arc_clear_m"]) < P.stop and float(after["v"]) == 0.0
-    _, forgetful = _steer(lane_map(), controller.initial_state(GROUND), GROUND, ASPECT)
+    _, forgetful = _steer(lane_map(), controller.initial_state(ROUND3), ROUND3, ASPECT)
     assert float(forgetful["v"]) == pytest.approx(GROUND.v, rel=0.01)
 
 
