@@ -7,6 +7,8 @@ import argparse
 import json
 import os
 import re
+import signal
+import textwrap
 import time
 
 import jax
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 
 from cli.exit_codes import EXIT_PEER_LOST
-from train import distributed, local_cluster
+from train import distributed, local_cluster, peer_watch
 from train.datasets import synthetic_voc
 from vitjax import segmenter, vit
 
@@ -132,3 +134,24 @@ def test_one_process_without_flags_is_unchanged(monkeypatch):
     assert not distributed.requested(parser.parse_args([]))
     monkeypatch.setenv("SLURM_STEP_NUM_TASKS", "8")  # inside srun: JAX reads the processes from SLURM
     assert distributed.requested(parser.parse_args([]))
+
+
+def test_a_child_that_finds_the_lost_peer_itself_leaves_one_line(tmp_path, monkeypatch, capfd):
+    """The runtime's error report (a glog line and its continuation lines) is held, and dropped when the child
+    then exits EXIT_PEER_LOST with its own line: what a failed collective after the coordinator died looks like."""
+    (tmp_path / "fake_peer.py").write_text(textwrap.dedent(f"""
+        import sys
+        print("dino epoch 1", file=sys.stderr)
+        print("E1223 23:05:01.123456 4242 coordination_service_agent.cc:123] GetKeyValue failed: UNAVAILABLE",
+              file=sys.stderr)
+        print("Additional GRPC error information from remote target coordination_service:", file=sys.stderr)
+        print(":UNKNOWN:Error received from peer {{grpc_message:\\"Connection reset\\"}}", file=sys.stderr)
+        print("fake_peer: error: the run's processes lost one of them (UNAVAILABLE)", file=sys.stderr)
+        sys.exit({EXIT_PEER_LOST})
+    """))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    before = signal.getsignal(signal.SIGINT)
+    assert peer_watch.watch("fake_peer", []) == EXIT_PEER_LOST
+    assert signal.getsignal(signal.SIGINT) is before  # the watcher's forwarding handlers are gone again
+    assert capfd.readouterr().err.splitlines() == [
+        "dino epoch 1", "fake_peer: error: the run's processes lost one of them (UNAVAILABLE)"]

@@ -7,7 +7,8 @@ JAX's coordination service aborts every surviving process once one stops sending
 Python cannot catch it. So the command runs itself once more as a child (same interpreter, same arguments, with
 distributed.SUPERVISED_ENV set) and passes its stdout and stderr through line by line, holding back only the
 coordination service's own log lines, gloo's connection notes and the abort's stack trace (the lines that follow a
-service error are held until the child ends: passed on unless the abort came). A child that
+service error are held until the child ends: passed on unless the abort came, and only the child's own
+`module: ...` lines when the child itself exits EXIT_PEER_LOST, as it does on a failed collective). A child that
 ends in that abort becomes one line on stderr and exit code EXIT_PEER_LOST; any other exit status is the child's.
 SIGINT and SIGTERM are passed on to the child.
 """
@@ -69,17 +70,10 @@ def _pass_stdout(stream) -> None:
             sys.stdout.flush()
 
 
-def watch(module: str, argv) -> int:
-    """Run `python -m module argv` as a watched child; its exit status, or EXIT_PEER_LOST after the abort."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    child = subprocess.Popen([sys.executable, "-m", module, *argv], env=_child_env(), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, errors="replace", bufsize=1)
-    out = threading.Thread(target=_pass_stdout, args=(child.stdout,), daemon=True, name="stdout")
-    out.start()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda s, _frame: child.send_signal(s))
+def _pass_stderr(stream, module: str, child) -> str | None:
+    """Pass the child's stderr on, holding what the runtime's errors bring; the abort's fatal line, or None."""
     fatal, trouble = None, None  # trouble: lines held since the service logged an error (its continuation lines)
-    for line in child.stderr:
+    for line in stream:
         if FATAL.match(line):
             fatal = line  # what follows is the status's continuation and the stack trace
         if fatal is not None or NOISE.match(line):
@@ -92,9 +86,29 @@ def watch(module: str, argv) -> int:
             trouble.append(line)
         else:
             sys.stderr.write(line)
-    sys.stderr.writelines(trouble if fatal is None and trouble else [])  # no abort came: they were the child's
     code = child.wait()
+    if fatal is None and trouble:  # no abort came: the held lines were the child's ...
+        if code == EXIT_PEER_LOST:  # ... but it found the lost peer itself: its one line, not the service's report
+            trouble = [line for line in trouble if line.startswith(f"{module}: ")]
+        sys.stderr.writelines(trouble)
+    return fatal
+
+
+def watch(module: str, argv) -> int:
+    """Run `python -m module argv` as a watched child; its exit status, or EXIT_PEER_LOST after the abort."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    child = subprocess.Popen([sys.executable, "-m", module, *argv], env=_child_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, errors="replace", bufsize=1)
+    out = threading.Thread(target=_pass_stdout, args=(child.stdout,), daemon=True, name="stdout")
+    out.start()
+    saved = {sig: signal.signal(sig, lambda s, _frame: child.send_signal(s)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        fatal = _pass_stderr(child.stderr, module, child)
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
     out.join()
+    code = child.returncode
     if fatal is None:
         return code if code >= 0 else 128 - code  # a signal: as a shell reports it
     print(f"{module}: error: the run's processes lost one of them (JAX distributed service: {_reason(fatal)}); "
