@@ -8,7 +8,6 @@ import json
 import os
 import re
 import signal
-import textwrap
 import time
 
 import jax
@@ -136,22 +135,36 @@ def test_one_process_without_flags_is_unchanged(monkeypatch):
     assert distributed.requested(parser.parse_args([]))
 
 
-def test_a_child_that_finds_the_lost_peer_itself_leaves_one_line(tmp_path, monkeypatch, capfd):
-    """The runtime's error report (a glog line and its continuation lines) is held, and dropped when the child
-    then exits EXIT_PEER_LOST with its own line: what a failed collective after the coordinator died looks like."""
-    (tmp_path / "fake_peer.py").write_text(textwrap.dedent(f"""
-        import sys
-        print("dino epoch 1", file=sys.stderr)
-        print("E1223 23:05:01.123456 4242 coordination_service_agent.cc:123] GetKeyValue failed: UNAVAILABLE",
-              file=sys.stderr)
-        print("Additional GRPC error information from remote target coordination_service:", file=sys.stderr)
-        print(":UNKNOWN:Error received from peer {{grpc_message:\\"Connection reset\\"}}", file=sys.stderr)
-        print("fake_peer: error: the run's processes lost one of them (UNAVAILABLE)", file=sys.stderr)
-        sys.exit({EXIT_PEER_LOST})
-    """))
+FAKE_REPORT = [  # a service log line and gRPC's continuation lines, as the survivors of a dead coordinator print
+    "{level}1223 23:05:01.123456 4242 {file}:123] GetKeyValue failed: UNAVAILABLE: Socket closed",
+    "Additional GRPC error information from remote target coordination_service:",
+    ":UNKNOWN:Error received from peer {{grpc_status:14}}"]
+FAKE_ABORT = ["F1223 23:05:01.2 4242 client.h:80] Terminating process because the JAX distributed service detected "
+              "fatal errors. absl::Status: UNAVAILABLE: Socket closed", "*** Check failure stack trace: ***"]
+
+
+@pytest.mark.parametrize("level, file, ends, reason", [
+    ("E", "coordination_service_agent.cc", "exit", "UNAVAILABLE"),  # the child finds the lost peer itself
+    ("W", "preemption_sync_manager.cc", "abort", "JAX distributed service: UNAVAILABLE: Socket closed"),
+])
+def test_the_runtimes_report_of_a_lost_peer_becomes_one_line(tmp_path, monkeypatch, capfd, level, file, ends,
+                                                              reason):
+    """What the survivors of a dead process print (held lines of the runtime, then the child's own line and exit
+    EXIT_PEER_LOST, or the service's abort) is one line after the run's own output."""
+    lines = [x.format(level=level, file=file) for x in FAKE_REPORT]
+    end = (f"print('fake_peer: error: the run\\'s processes lost one of them ({reason})', file=sys.stderr); "
+           f"sys.exit({EXIT_PEER_LOST})" if ends == "exit" else
+           f"print({chr(10).join(FAKE_ABORT)!r}, file=sys.stderr); sys.stderr.flush(); os.abort()")
+    (tmp_path / "fake_peer.py").write_text(
+        "import os, sys\nprint('[Gloo] Rank 1'); print(' is connected to 3 peer ranks. Expected number of "
+        "connected peer ranks is : 3')\nprint('dino epoch 1', file=sys.stderr)\n"
+        f"print({chr(10).join(lines)!r}, file=sys.stderr)\n{end}\n")
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
     before = signal.getsignal(signal.SIGINT)
     assert peer_watch.watch("fake_peer", []) == EXIT_PEER_LOST
     assert signal.getsignal(signal.SIGINT) is before  # the watcher's forwarding handlers are gone again
-    assert capfd.readouterr().err.splitlines() == [
-        "dino epoch 1", "fake_peer: error: the run's processes lost one of them (UNAVAILABLE)"]
+    said = capfd.readouterr()
+    assert said.out == ""  # gloo's connection note, even split over two lines by its threads' writes
+    err = said.err.splitlines()
+    assert err[0] == "dino epoch 1" and len(err) == 2, err
+    assert err[1].startswith(f"fake_peer: error: the run's processes lost one of them ({reason}")

@@ -31,7 +31,8 @@ SERVICE_LOG = re.compile(r"^[IWEF]\d{4} [\d:.]+\s+\d+ (coordination_service\w*|c
                          r"preemption\w*|grpc\w*)\.(cc|h):\d+\]")
 RUNTIME_ERROR = re.compile(r"^[EF]\d{4} [\d:.]+\s+\d+ [\w.]+\.(cc|h):\d+\]")  # any C++ error line of the runtime
 FATAL = re.compile(r"^F\d{4} .*Terminating process because the JAX distributed service detected fatal errors")
-NOISE = re.compile(r"^\[Gloo\] ")
+# gloo's connection notes on stdout; their C++ threads' writes can split one note over two lines
+NOISE = re.compile(r"\[Gloo\] |connected peer ranks")
 
 
 def watched() -> bool:
@@ -65,7 +66,7 @@ def _reason(line: str) -> str:
 
 def _pass_stdout(stream) -> None:
     for line in stream:  # gloo prints its connection notes to stdout
-        if not NOISE.match(line):
+        if not NOISE.search(line):
             sys.stdout.write(line)
             sys.stdout.flush()
 
@@ -76,10 +77,12 @@ def _pass_stderr(stream, module: str, child) -> str | None:
     for line in stream:
         if FATAL.match(line):
             fatal = line  # what follows is the status's continuation and the stack trace
-        if fatal is not None or NOISE.match(line):
+        if fatal is not None or NOISE.search(line):
             continue
-        if RUNTIME_ERROR.match(line) and trouble is None:
-            trouble = []  # held from here: the abort may follow, and the error's continuation lines with it
+        # held from an error of the runtime, or a warning of the service, on: the abort may follow, and the
+        # message's continuation lines (gRPC's report) come with it
+        if trouble is None and (RUNTIME_ERROR.match(line) or (SERVICE_LOG.match(line) and line[0] != "I")):
+            trouble = []
         if SERVICE_LOG.match(line):
             continue
         if trouble is not None:
