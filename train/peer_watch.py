@@ -54,6 +54,16 @@ def exit_with_watcher() -> None:
     threading.Thread(target=poll, daemon=True, name="watcher-alive").start()
 
 
+def supervise(module: str, requested: bool, argv) -> int | None:
+    """In a CLI's main(): when several processes are `requested` and this is not the watched child, run the
+    command as one (watch) and give its exit status; else None, the command goes on here (a watched child ends
+    when its watcher does)."""
+    if requested and not watched():
+        return watch(module, argv)  # a dead peer: one line, not an abort's page
+    exit_with_watcher()
+    return None
+
+
 def _child_env() -> dict:
     return dict(os.environ, **{SUPERVISED_ENV: "1", "PYTHONUNBUFFERED": "1"})
 

@@ -378,9 +378,9 @@ def main(argv=None) -> int:
     parser = run_config.parser(__doc__)
     distributed.add_flags(parser)
     args = parser.parse_args(argv)
-    if distributed.requested(args) and not peer_watch.watched():
-        return peer_watch.watch("train.run", argv)  # a dead peer: one line, not an abort's page
-    peer_watch.exit_with_watcher()
+    watched = peer_watch.supervise("train.run", distributed.requested(args), argv)
+    if watched is not None:
+        return watched
     checkpoints.quiet_orbax_leftovers()
     try:
         distributed.initialize(args)
