@@ -9,6 +9,9 @@
 #   bash results/closed_loop.sh ground          # rows labels_ground, vit1_240_ground, vit1_240 (the authors'
 #                                               # proportional form, same model), dtcore_agent_v022 (our speed)
 #   INCIDENTS=1 bash results/closed_loop.sh ... # also --incidents $PLOTS/incidents/ROW_MAP (the causes column)
+#   HOLD=2 bash results/closed_loop.sh ...      # hold every command 2 frames (--latency-frames 2), whatever the
+#                                               # load: the hold an idle machine measures, so that rows can be
+#                                               # driven side by side and rerun to the same result
 #   bash results/closed_loop.sh layouts ROW     # ROW on random layouts 0-9 of vitjax_heldout_obstacles (SEEDS="3 4": some)
 #                                               # (results/closed_loop/layouts/ROW_vitjax_heldout_obstacles_layoutK.json)
 #
@@ -57,7 +60,7 @@ run_row() {  # run_row ROW MAP...
     # shellcheck disable=SC2086  # the row's arguments are words
     "$PY" -m nav.evaluate $args --scene "$scene" --map "$map" --laps 5 \
       --json "results/closed_loop/${row}_${map}.json" --plot "$PLOTS/${row}_${map}.png" \
-      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}"}
+      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}"} ${HOLD:+--latency-frames "$HOLD"}
   done
 }
 
@@ -70,7 +73,7 @@ run_layouts() {  # run_layouts ROW: the held-out obstacle map's random layouts 0
     # shellcheck disable=SC2086
     "$PY" -m nav.evaluate $args --scene obstacles --map "$map" --layout random --seed "$seed" --laps 5 \
       --json "results/closed_loop/layouts/${row}_${map}_layout${seed}.json" --plot "$PLOTS/${row}_${map}_layout${seed}.png" \
-      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}_layout${seed}"}
+      ${INCIDENTS:+--incidents "$PLOTS/incidents/${row}_${map}_layout${seed}"} ${HOLD:+--latency-frames "$HOLD"}
   done
 }
 

@@ -24,7 +24,7 @@ G = 30  # a 240 input's class map
 ASPECT = 4 / 3
 GROUND = controller.ControllerConfig(task="obstacles", form="ground")
 P = GROUND.ground
-ROUND3 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=True, pass_near=0.35))  # opt-in
+ROUND2 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=False, pass_near=0.0))  # commit 84cf0bc
 _steer = jax.jit(controller.steer, static_argnums=(2, 3))
 
 
@@ -95,9 +95,9 @@ def test_off_centre_it_steers_back():
 @pytest.mark.parametrize("distance", [0.30, 0.40, 0.50])
 def test_speed_law_slows_for_what_cannot_be_passed(distance):
     """An obstacle in our lane and one in the other lane beside it: no pass, v follows the speed law (the lane
-    law's alone: the swept arc's dodge is tested below)."""
+    law's alone, the second round: the swept arc's dodge is tested below)."""
     cm = lane_map(obstacles=[(distance, 0.0), (distance + 0.05, 0.265)])
-    _, out = drive(cm, config=GROUND)
+    _, out = drive(cm, config=ROUND2)
     seen = float(out["obstacle_ahead_m"])
     assert seen == pytest.approx(distance, abs=0.05)
     assert not out["passing"]
@@ -133,8 +133,8 @@ def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
     straight on, slowing; the swept arc turns onto the nearest free arc, left (a right one would cross the white
     line), free as far as it looks."""
     cm = lane_map(obstacles=[(0.28, 0.0), (0.6, 0.265)])
-    _, without = drive(cm, config=GROUND)
-    _, out = drive(cm, config=ROUND3)
+    _, without = drive(cm, config=ROUND2)
+    _, out = drive(cm, config=GROUND)
     assert abs(float(without["curvature"])) < 0.2 and not out["passing"]
     assert float(out["curvature"]) > 1.0 and float(out["arc_clear_m"]) >= P.swept_need
     # the arc is free but for the edge of the view: the speed law reads its clearance, no longer the lane's
@@ -145,13 +145,13 @@ def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
 def test_an_object_that_left_the_view_still_blocks_the_arc():
     """A duck at the bottom of the view, 3 cm right of our path: one frame later, driven 4 cm, it is nearer than
     the camera sees, but remembered (phi's obstacle points) and still on the arc, so the robot stops short."""
-    phi, out = drive(lane_map(obstacles=[(0.16, -0.03)]), frames=1, config=ROUND3)
+    phi, out = drive(lane_map(obstacles=[(0.16, -0.03)]), frames=1, config=GROUND)
     remembered = np.asarray(phi[7:]).reshape(2, -1)
     assert remembered[0].min() == pytest.approx(0.16, abs=0.03)
     phi = phi.at[4].set(0.04 / (P.speed_gain * P.period)).at[5].set(0.0)  # as if it drove 4 cm straight
-    _, after = _steer(lane_map(), phi, ROUND3, ASPECT)  # the duck is out of view
+    _, after = _steer(lane_map(), phi, GROUND, ASPECT)  # the duck is out of view
     assert float(after["arc_clear_m"]) < P.stop and float(after["v"]) == 0.0
-    _, forgetful = _steer(lane_map(), controller.initial_state(ROUND3), ROUND3, ASPECT)
+    _, forgetful = _steer(lane_map(), controller.initial_state(GROUND), GROUND, ASPECT)
     assert float(forgetful["v"]) == pytest.approx(GROUND.v, rel=0.01)
 
 
@@ -202,6 +202,23 @@ def test_lane_following_reads_the_lines_only():
         _, without = drive(lane_map(), frames=2, config=lane)
         assert not with_duck["passing"] and float(with_duck["obstacle_ahead_m"]) == 1e3
         assert float(with_duck["v"]) == pytest.approx(float(without["v"]), rel=1e-3)
+
+
+def test_lane_following_drives_as_the_second_round():
+    """Task "lane" sees no objects: the frozen third round's commands equal the second round's exactly, in a
+    straight, a tight curve and an offset (the lane rows of commit 84cf0bc stand for both)."""
+    x, y = camera.patch_ground_points(G, G, ASPECT)
+    curve = np.zeros((G, G), np.int32)
+    bend = -(x ** 2) / (2 * 0.4)
+    curve[np.isfinite(x) & (np.abs(y - (0.1325 + bend)) < 0.02)] = CLASS_ID["yellow-lane"]
+    curve[np.isfinite(x) & (np.abs(y - (-0.1325 + bend)) < 0.025)] = CLASS_ID["white-lane"]
+    third = controller.ControllerConfig(task="lane", form="ground")
+    second = dataclasses.replace(third, ground=ROUND2.ground)
+    for cm in (lane_map(obstacles=[(0.3, 0.0)]), curve, lane_map(0.1825, -0.0825)):
+        phi3, out3 = drive(cm, frames=4, config=third)
+        phi2, out2 = drive(cm, frames=4, config=second)
+        assert (float(out3["v"]), float(out3["omega"])) == (float(out2["v"]), float(out2["omega"]))
+        assert np.array_equal(np.asarray(phi3[:7]), np.asarray(phi2[:7]))
 
 
 def test_hand_still_stops_the_ground_form():

@@ -101,11 +101,11 @@ class GroundParams:
     pass_extra: float = 0.45  # m: stay in the other lane this far past the object's near edge
     pass_max_slope: float = 0.35  # start a pass only with the lane within atan(0.35) = 19 degrees of the heading
     pass_max_curvature: float = 0.3  # 1/m: ... and the lane straight (radius over 3 m) where it is read,
-    pass_near: float = 0.0  # m: ... or the object this near, inside the band where the lane is read (0: never)
+    pass_near: float = 0.35  # m: ... or the object this near, inside the band where the lane is read (0: never)
     curve_slow: float = 0.1  # m: v is divided by 1 + curve_slow * |the commanded path curvature (1/m)|
-    # Round three (items 4's pass_near and 5), opt-in until its held-out rows are driven: GroundParams(swept=True,
-    # pass_near=0.35). The defaults drive exactly as the frozen second round (the README's rows).
-    swept: bool = False  # check the commanded arc itself for objects (vitjax/swept_path.py), and dodge on it
+    # Round three (pass_near above and the swept arc), frozen 2026-12-24 before its held-out rows were driven;
+    # GroundParams(swept=False, pass_near=0.0) drives exactly as the second round (commit 84cf0bc's rows).
+    swept: bool = True  # check the commanded arc itself for objects (vitjax/swept_path.py), and dodge on it
     half_width: float = 0.1  # m: the robot's half width with a margin, for the swept arc
     line_margin: float = 0.03  # m: a dodge may not take the robot's centre this near a white line (off the road)
     min_hits: int = 2  # obstacle patches on an arc that block it
