@@ -6,6 +6,11 @@
     python -m nav.run --run runs/sim --source sim:vitjax_obstacles --task obstacles --form ground --frames 600
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --host vitbot.local --resolution 240   # a robot
     python -m nav.run --run runs/cpu --source duckiebot:vitbot --calibration kinematics/vitbot.yaml
+    python -m nav.run --run runs/sim_240.onnx --runtime openvino --source sim:vitjax_loop --task lane --frames 300
+
+--runtime jax (default) runs the model directory's one compiled function per frame (vitjax.nav.step);
+onnxruntime, openvino and openvino-f32 run an ONNX file written by `python -m convert.flax_to_onnx` inside the
+same per-frame pipeline (nav/robot/onnx_policy.py: the same resize, normalisation and controller).
 
 With the simulator the commands drive the simulated Duckiebot; with `duckiebot:NAME` the robot's camera is the
 source and its wheels take the commands through dt-core's kinematics (nav/robot/duckiebot.py, nav/robot/kinematics.py;
@@ -24,6 +29,7 @@ import sys
 from pathlib import Path
 
 from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
+from nav.robot.onnx_policy import RUNTIMES
 from vitjax.controller import FORMS
 from vitjax.execution import DRIVING_DTYPES, driving_dtype
 from vitjax.ground_control import GroundParams
@@ -48,6 +54,26 @@ def _log_only(path) -> str | None:
     return None if ok else "is not a command log written by python -m nav.run"
 
 
+def _onnx_pilot(args, ground):
+    """--runtime onnxruntime | openvino[-f32]: the ONNX file's policy; ValueError (one line) when it cannot drive."""
+    import importlib.util
+
+    from nav.robot.onnx_policy import onnx_policy
+
+    if args.compute_dtype != "auto":
+        raise ValueError(f"--compute-dtype applies to --runtime jax; {args.runtime} picks its own precision "
+                         "(openvino-f32 forces float32)")
+    package = {"onnxruntime": "onnxruntime"}.get(args.runtime, "openvino")
+    for module in ("onnx", package):
+        if importlib.util.find_spec(module) is None:
+            raise ValueError(f"--runtime {args.runtime} needs {module}: pip install -e '.[bench]'")
+    if args.run.is_dir():
+        raise ValueError(f"--runtime {args.runtime} runs an .onnx file, and {args.run} is a directory (export it: "
+                         f"python -m convert.flax_to_onnx --run {args.run} --out MODEL.onnx)")
+    return onnx_policy(args.run, args.runtime, task=args.task, resolution=args.resolution, form=args.form,
+                       ground=ground)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
         print(f"nav.run: error: {message}", file=sys.stderr)
@@ -56,7 +82,10 @@ class _Parser(argparse.ArgumentParser):
 
 def main(argv=None) -> int:
     parser = _Parser(prog="python -m nav.run", description=__doc__.split("\n")[0])
-    parser.add_argument("--run", required=True, type=Path, help="training run directory (or its model/)")
+    parser.add_argument("--run", required=True, type=Path,
+                        help="training run directory (or its model/); with an ONNX --runtime, the .onnx file")
+    parser.add_argument("--runtime", choices=("jax",) + RUNTIMES, default="jax",
+                        help="what runs the network: jax (default), or an ONNX runtime for a convert.flax_to_onnx file")
     parser.add_argument("--source", required=True,
                         help="sim[:MAP], duckiebot:NAME, a video file, a camera index, or a folder")
     parser.add_argument("--task", choices=("lane", "obstacles"), default="lane")
@@ -96,10 +125,12 @@ def main(argv=None) -> int:
         for flag, path, owner in (("--record", args.record, _video_only), ("--commands", args.commands, _log_only)):
             if path is not None:  # before the model loads and the camera opens; never an input, never foreign
                 check_output(check_writable(path, flag), overwrite=True, owner=owner, inputs=inputs, flag=flag)
-        model = vitjax.load(args.run)
-        pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
-                                  compute_dtype=driving_dtype(args.compute_dtype),
-                                  ground=GroundParams(period=1.0 / args.rate))  # its state moves at the loop rate
+        ground = GroundParams(period=1.0 / args.rate)  # its state moves at the loop rate
+        if args.runtime == "jax":
+            pilot = policy.vit_policy(vitjax.load(args.run), task=args.task, resolution=args.resolution,
+                                      form=args.form, compute_dtype=driving_dtype(args.compute_dtype), ground=ground)
+        else:
+            pilot = _onnx_pilot(args, ground)
         if args.source.startswith("duckiebot:"):
             from nav.robot import duckiebot  # OpenCV; the SDK loads when it connects
 
@@ -117,7 +148,8 @@ def main(argv=None) -> int:
     else:
         wheels = frame_sources.CommandLog(args.commands)
     recorder = overlay.OverlayRecorder(args.record, args.rate) if args.record else None
-    log(f"driving {args.task} at {pilot.pilot.config.resolution}x{pilot.pilot.config.resolution} from {args.source}")
+    r = pilot.pilot.config.resolution if args.runtime == "jax" else pilot.resolution
+    log(f"driving {args.task} at {r}x{r} from {args.source} ({args.runtime})")
     try:
         stats = robot_loop.run_loop(source, wheels, pilot, rate_hz=args.rate, max_frames=args.frames,
                                     on_frame=recorder, log=log)

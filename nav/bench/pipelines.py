@@ -39,7 +39,9 @@ FRAME_FILE = ROOT / "nav" / "assets" / "duckietown_frame.jpg"
 # The networks (the four backbones with the authors' MLP head) are in nav/bench/models.py.
 CONTROL = controller.ControllerConfig(task="lane")
 VITJAX = ("vitjax", "vitjax-bf16", "vitjax-ffi")  # f32, bf16 matmuls, f32 with the fused attention kernel
-FRAMEWORKS = (*VITJAX, "torch", *PEERS)
+# nav.run --runtime R: an ONNX runtime inside vitjax's per-frame pipeline (nav/robot/onnx_policy.py), one per peer
+NAVRUN = {"navrun-onnxruntime": "onnxruntime", "navrun-openvino": "openvino", "navrun-openvino-f32": "openvino-f32"}
+FRAMEWORKS = (*VITJAX, "torch", *PEERS, *NAVRUN)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,8 +175,38 @@ def pipeline_peer(peer: str, model, r: int) -> Pipeline:
     return Pipeline(run=run, matmul=lambda: a @ a, info=info | {"threads": torch.get_num_threads()})
 
 
+def pipeline_navrun(runtime: str, model, r: int) -> Pipeline:
+    """`nav.run --runtime RUNTIME`'s per-frame pipeline (nav/robot/onnx_policy.py: vitjax's jitted resize and
+    normalisation, the graph on the runtime, vitjax's jitted controller) on convert.flax_to_onnx's export of the
+    vitjax model of seed 0: the same graph the peer runs, with its metadata."""
+    import tempfile
+
+    import jax
+    import torch
+
+    from convert import onnx_export
+    from nav.robot.onnx_policy import onnx_policy
+    from vitjax import segmenter
+
+    cfg = bench_models.segmenter_config(model)
+    tmp = tempfile.TemporaryDirectory(prefix="vitjax_navrun_")
+    path = Path(tmp.name) / "model.onnx"
+    onnx_export.write(segmenter.Segmenter(segmenter.init(jax.random.key(0), cfg), cfg, CLASS_NAMES, r, {}), r, path)
+    policy = onnx_policy(path, runtime, task=CONTROL.task, threads=torch.get_num_threads())
+    camera = frame()
+    a = torch.randn(2048, 2048)
+
+    def run():
+        run.tmp = tmp  # the file lives as long as the pipeline (OpenVINO may map it)
+        return policy(camera)[:2]
+
+    return Pipeline(run=run, matmul=lambda: a @ a, info=policy.info | {"threads": torch.get_num_threads()})
+
+
 def build(framework: str, model, r: int) -> Pipeline:
     """The pipeline a worker for `framework` (one of FRAMEWORKS) times."""
+    if framework in NAVRUN:
+        return pipeline_navrun(NAVRUN[framework], model, r)
     if framework == "torch":
         return pipeline_torch(model, r)
     if framework in PEERS:
@@ -190,7 +222,7 @@ def serve(framework: str, model, r: int) -> int:
     if framework not in FRAMEWORKS:
         print(f"bench worker: unknown framework {framework!r}, expected one of {FRAMEWORKS}", file=sys.stderr)
         return EXIT_REFUSED
-    if framework in PEERS and (missing := missing_package(framework)):
+    if framework in (*PEERS, *NAVRUN) and (missing := missing_package(NAVRUN.get(framework, framework))):
         print(f"bench worker: {framework} needs the package {missing!r}: pip install -e '.[bench]'",
               file=sys.stderr)
         return EXIT_REFUSED
