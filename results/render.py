@@ -17,6 +17,7 @@ the README is left as written. Blocks and their sources:
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
     multiprocess results/multiprocess.json   python -m train.bench_processes --json results/multiprocess.json
+    pretrain-recipe  results/pretrain_recipe.json  python -m train.bench_recipe --preset dino-vits8 --json ...
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -260,6 +261,21 @@ def multiprocess(results: Path) -> str:
     return text + f" Measured on a {describe(rec['machine'])}. " + origin({"multiprocess.json": rec})
 
 
+def pretrain_recipe(results: Path) -> str:
+    """The README's sentence on a pretraining preset's throughput per device (train.bench_recipe)."""
+    rec = load(results, "pretrain_recipe.json")
+    try:
+        per_batch = rec["preset_batch_size"] / rec["images_per_s"]  # s: one device alone through one total batch
+        text = (f"`--preset {rec['preset']}` on one device of this CPU (`train.bench_recipe`, {rec['batch_size']} "
+                f"images a step in place of the preset's total of {rec['preset_batch_size']}): "
+                f"{rec['images_per_s']:.2f} images/s, {rec['step_s']:.1f} s a step; one device alone would take "
+                f"{per_batch / 60:.0f} min for one total batch of {rec['preset_batch_size']}.")
+    except (KeyError, ValueError, TypeError, ZeroDivisionError) as e:
+        raise ResultsError(f"results/pretrain_recipe.json lacks {e} (write it with python -m train.bench_recipe "
+                           "--json)") from None
+    return text + f" Measured on a {describe(rec['machine'])}. " + origin({"pretrain_recipe.json": rec})
+
+
 def sim_preset(results: Path) -> str:
     """The closed-loop driver's recipe: training time and test scores of the --preset sim run."""
     rec = load(results, "sim_preset.json")
@@ -389,7 +405,7 @@ def profile(results: Path) -> str:
 
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
-          "multiprocess": multiprocess}
+          "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe}
 
 
 def wrap(block: str) -> str:

@@ -104,10 +104,8 @@ def test_bad_arguments(capsys):
 
 def test_a_failing_worker_is_reported_and_the_others_still_run():
     out = pipelines.measure_row(1, 64, 1, ["vitjax", "no-such-framework"])
-    assert out["no-such-framework"] == {
-        "error": "exit 2: bench worker: unknown framework 'no-such-framework', expected one of "
-                 "('vitjax', 'vitjax-bf16', 'vitjax-ffi', 'torch', 'torch-compile', 'onnxruntime', 'openvino-f32', "
-                 "'openvino')"}
+    said = f"bench worker: unknown framework 'no-such-framework', expected one of {pipelines.FRAMEWORKS}"
+    assert out["no-such-framework"] == {"error": f"exit 2: {said[:200]}"}  # the worker's last line, cut at 200
     assert len(out["vitjax"]["times_s"]) == 1 and "ratio" not in out["vitjax"]
 
 
