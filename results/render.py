@@ -18,6 +18,7 @@ the README is left as written. Blocks and their sources:
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
     multiprocess results/multiprocess.json   python -m train.bench_processes --json results/multiprocess.json
     pretrain-recipe  results/pretrain_recipe.json  python -m train.bench_recipe --preset dino-vits8 --json ...
+    runtimes     results/runtimes.json       python -m nav.bench.runtimes ... --json results/runtimes.json
 
 results/paper.json holds the paper's own numbers that the tables print beside ours. Standard library only: the
 renderer reads JSON and writes text, so it runs (and the README test passes) without jax or torch.
@@ -95,6 +96,12 @@ BASELINE_NAMES = {"dt-core": "dt-core lane follower", "dt-core-agent": "dt-core 
                   "labels (proportional)": "simulator labels (perfect perception), proportional controller"}
 
 
+def ground_round(params: dict) -> int:
+    """The round of the ground controller's parameters a record holds: 3 with the swept arc on, 2 with the
+    curve slow-down (commit 84cf0bc), else 1 (df930f5)."""
+    return 3 if params.get("swept") else 2 if "curve_slow" in params else 1
+
+
 def _driver(name: str, rec: dict) -> tuple[tuple, str]:
     """(sort key, the driver's name in the table) of one closed-loop record; a ResultsError names a file that
     lacks what the table needs."""
@@ -110,19 +117,22 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
         offset = rec.get("offset_m") or 0.0
         return (0, offset != 0, -offset), "privileged (true pose)" + (f", {offset * 100:+.0f} cm" if offset else "")
     form = (rec.get("controller") or {}).get("form", "proportional")
+    # the ground form: which frozen round of its parameters (vitjax/ground_control.py GroundParams)
+    rounds = f" (round {ground_round(rec['controller'].get('ground') or {})})" if form == "ground" else ""
     speed = rec.get("speed")
     at = ("" if speed is None else f", v {speed:.2f}") + (", fisheye camera" if rec.get("distortion") else "") \
         + (", randomised light and textures" if rec.get("domain_rand") else "")
     if model.startswith("vit-"):
         dtype = rec.get("compute_dtype") or "float32"
         label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
-        label += "" if form == "proportional" else f", {form} controller"
+        label += "" if form == "proportional" else f", {form} controller{rounds}"
         rank = DRIVER_ORDER.index("vit-")
-        return (rank, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, speed or 0, at), label + at
+        return (rank, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, rounds, speed or 0, at), \
+            label + at
     rank = next((i for i, prefix in enumerate(DRIVER_ORDER) if model == prefix or model.startswith(prefix + " ")),
                 len(DRIVER_ORDER))
-    label = BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller"))
-    return (rank, model, speed or 0, at), label + at
+    label = BASELINE_NAMES.get(model, model.replace("hsv", "HSV lines + our controller")) + rounds
+    return (rank, model, rounds, speed or 0, at), label + at
 
 
 # Within a driver: the training maps, then the held-out ones (nav/evaluate.py SCENES, HELD_OUT), then others.
@@ -155,7 +165,7 @@ def closed_loop(results: Path) -> str:
             "nav/closedloop/aido_metrics.py); causes: the infractions' causes perception / control / "
             "dynamics-latency / harness where the row was run with --incidents (nav/closedloop/incidents.py):", "",
             f"| driver | input | camera | map | outer | inner | total | m/s | dev cm | causes p / c / l / h | "
-            f"policy ms / hold | {paper_head} |",
+            f"policy ms / hold frames (fixed: --latency-frames) | {paper_head} |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         order = lambda r: (r[0], MAP_ORDER.index(r[1]) if r[1] in MAP_ORDER else len(MAP_ORDER), r[1])
         for key, map_name, label, rec in sorted(rows[scene], key=order):
@@ -163,6 +173,7 @@ def closed_loop(results: Path) -> str:
             ms = [r["policy_s"] * 1e3 for r in rec["runs"] if r.get("policy_s") is not None]
             hold = [r["hold_frames"] for r in rec["runs"] if r.get("hold_frames") is not None]
             timing = f"{span(min(ms), max(ms), '.0f')} / {span(min(hold), max(hold), '.0f')}" if ms and hold else "-"
+            timing += " (fixed)" if rec.get("latency_frames") and timing != "-" else ""  # --latency-frames N
             cells = [f"{_loop_cell(runs[d], rec['max_seconds'])} ({runs[d]['target']})" if d in runs else "-"
                      for d in ("outer", "inner")]
             total = f"{sum(r['minor'] for r in rec['runs'])} / {sum(r['major'] for r in rec['runs'])}"
@@ -274,6 +285,30 @@ def pretrain_recipe(results: Path) -> str:
         raise ResultsError(f"results/pretrain_recipe.json lacks {e} (write it with python -m train.bench_recipe "
                            "--json)") from None
     return text + f" Measured on a {describe(rec['machine'])}. " + origin({"pretrain_recipe.json": rec})
+
+
+RUNTIME_NAMES = {"onnxruntime": "ONNX Runtime", "openvino-f32": "OpenVINO f32", "openvino": "OpenVINO default"}
+
+
+def runtimes(results: Path) -> str:
+    """The README's table of nav.run --runtime against the same runtime in the benchmark's pipeline."""
+    rec = load(results, "runtimes.json")
+    lines = ["| model | input | runtime | benchmark pipeline im/s | `nav.run --runtime` im/s | ratio (min-max) |",
+             "|---|---|---|---|---|---|"]
+    for row in rec["rows"]:
+        for runtime, name in RUNTIME_NAMES.items():
+            cell = row[runtime]
+            if "error" in cell:
+                lines.append(f"| ViT {row['depth']} | {row['resolution']} | {name} | failed: {cell['error']} | - | - |")
+                continue
+            lo, hi = cell["ratio_range"]
+            lines.append(f"| ViT {row['depth']} | {row['resolution']} | {name} ({cell['precision']}) | "
+                         f"{rate(cell['peer_images_per_s'])} | {rate(cell['navrun_images_per_s'])} | "
+                         f"{cell['ratio']:.2f} ({span(lo, hi, '.2f')}) |")
+    head = (f"`nav.run --runtime` beside the same runtime in the benchmark's own pipeline (`nav.bench.runtimes`, "
+            f"paired over {rec['reps']} rounds; ratio > 1: nav.run's pipeline faster). Measured on a "
+            f"{describe(rec['machine'])}. " + origin({"runtimes.json": rec}))
+    return "\n".join([head, ""] + lines)
 
 
 def sim_preset(results: Path) -> str:
@@ -405,7 +440,7 @@ def profile(results: Path) -> str:
 
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
-          "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe}
+          "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe, "runtimes": runtimes}
 
 
 def wrap(block: str) -> str:

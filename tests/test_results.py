@@ -1,5 +1,6 @@
 """Published numbers: the README's tables are the rendering of results/*.json, and each file says where it came from."""
 
+import dataclasses
 import json
 import os
 import re
@@ -76,7 +77,8 @@ def test_a_row_names_its_controller_form_speed_and_camera(tmp_path):
     rec = json.loads(sorted((copy / "closed_loop").glob("vit1_240_bf16_*.json"))[0].read_text())
     ground = {"controller": {"form": "ground"}}
     variants = {"ground": ground, "slow": {**ground, "speed": 0.1}, "fisheye": {**ground, "distortion": True}}
-    labels = (", ground controller |", ", ground controller, v 0.10 |", ", ground controller, fisheye camera |")
+    labels = (", ground controller (round 1) |", ", ground controller (round 1), v 0.10 |",
+              ", ground controller (round 1), fisheye camera |")  # no GroundParams recorded: the first round
     before = [render.closed_loop(copy).count(label) for label in labels]
     for name, change in variants.items():
         (copy / "closed_loop" / f"variant_{name}.json").write_text(json.dumps({**rec, **change}))
@@ -88,7 +90,7 @@ def test_a_row_names_its_controller_form_speed_and_camera(tmp_path):
     (copy / "closed_loop" / "variant_labels.json").write_text(json.dumps(labels))
     table = render.closed_loop(copy)
     assert "| dt-core lane follower, agent.yaml, v 0.22 |" in table
-    assert table.index("| simulator labels (perfect perception), ground controller |") < table.index("| ViT-1")
+    assert table.index("| simulator labels (perfect perception), ground controller (round 1) |") < table.index("| ViT-1")
 
 
 def test_blocks_must_match_the_renderers():
@@ -217,3 +219,13 @@ def test_render_check_refuses_a_results_file_of_the_wrong_shape_in_one_line(tmp_
         assert len(err) == 1 and err[0].startswith("results.render: error: ") and \
             says.format(results=results) in err[0], err
     assert readme.read_bytes() == before
+
+
+def test_the_ground_rows_name_the_round_of_their_frozen_parameters():
+    """Round 3 turned the swept arc on, round 2 added the curve slow-down, round 1 had neither (GroundParams)."""
+    from vitjax.ground_control import GroundParams
+
+    third = dataclasses.asdict(GroundParams())
+    second = dataclasses.asdict(GroundParams(swept=False, pass_near=0.0))
+    first = {k: v for k, v in second.items() if k != "curve_slow"}
+    assert [render.ground_round(p) for p in (third, second, first)] == [3, 2, 1]
