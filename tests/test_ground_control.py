@@ -155,6 +155,30 @@ def test_an_object_that_left_the_view_still_blocks_the_arc():
     assert float(forgetful["v"]) == pytest.approx(GROUND.v, rel=0.01)
 
 
+def test_a_robot_standing_before_an_object_at_an_angle_passes_only_with_pass_stopped():
+    """The lane 31 degrees off the heading (as at a curve's exit; no pass may start there, pass_near off) and a
+    duck in our lane 0.3 m ahead: at rest, the fourth-round candidate starts the pass; moving, or without it, the
+    robot stays in its lane."""
+    x, y = camera.patch_ground_points(G, G, ASPECT)
+    cm = np.zeros((G, G), np.int32)
+    cm[np.isfinite(x) & (np.abs(y - (0.1325 + 0.6 * x)) < 0.02)] = CLASS_ID["yellow-lane"]
+    cm[np.isfinite(x) & (np.abs(y - (-0.1325 + 0.6 * x)) < 0.025)] = CLASS_ID["white-lane"]
+    waiting = dataclasses.replace(GROUND, ground=dataclasses.replace(P, pass_near=0.0))
+    stopping = dataclasses.replace(GROUND, ground=dataclasses.replace(P, pass_near=0.0, pass_stopped=True))
+    phi = controller.initial_state(waiting)
+    for _ in range(10):  # the lane model finds the lines; the robot stands (the frame does not move)
+        phi, _ = _steer(cm, phi.at[4].set(0.0).at[5].set(0.0), waiting, ASPECT)
+    rest = phi.at[4].set(0.0).at[5].set(0.0)
+    duck = lane_map(obstacles=[(0.3, 0.18)])
+    cm[duck == CLASS_ID["duck"]] = CLASS_ID["duck"]
+    _, waits = _steer(cm, rest, waiting, ASPECT)
+    _, passes = _steer(cm, rest, stopping, ASPECT)
+    _, moving = _steer(cm, rest.at[4].set(0.1), stopping, ASPECT)
+    assert abs(float(waits["lane_model"][1])) > P.pass_max_slope  # no pass starts here
+    assert float(waits["obstacle_ahead_m"]) < P.pass_trigger
+    assert not bool(waits["passing"]) and bool(passes["passing"]) and not bool(moving["passing"])
+
+
 def test_passes_on_the_left_when_the_other_lane_is_free():
     phi, out = drive(lane_map(obstacles=[(0.5, 0.0)]), frames=2)
     assert out["passing"] and float(out["omega"]) > 0.5  # towards the other lane

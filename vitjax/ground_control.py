@@ -25,7 +25,8 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    to go on straight). Signs stand beside the road: they are never passed, they only slow the robot.
 4. Passing: when `ahead` is nearer than `pass_trigger`, the other lane is free `pass_clear` beyond it and the
    lane is straight where it is read (a pass is not started into a curve, where the lanes ahead are
-   extrapolated, unless the object is nearer than `pass_near`, inside the band where the lane is read), the
+   extrapolated, unless the object is nearer than `pass_near`, inside the band where the lane is read, or the
+   robot stands still before it with `pass_stopped`: else it would wait there for ever), the
    target becomes the other lane until the robot has driven `pass_extra` past the object (the distance left is
    state, counted down by the commanded speed). A pass into something nearer than what it passes is called off.
 5. Swept arc (`swept`, vitjax/swept_path.py): the lane corridors miss what stands on the path the robot is
@@ -113,6 +114,9 @@ class GroundParams:
     swept_horizon: float = 0.6  # m: how far along an arc objects count
     swept_max_curvature: float = 8.0  # 1/m: the candidates span +-this ...
     swept_candidates: int = 33  # ... in this many curvatures
+    # A candidate for a fourth round, off (not tuned): a robot stopped before what stands in its lane starts the
+    # pass wherever it is, curve or not, once the other lane is free (third round's held-out "stuck" majors).
+    pass_stopped: bool = False
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -227,7 +231,8 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     straight = (jnp.abs(model[1]) < p.pass_max_slope) & (jnp.abs(2 * model[2]) < p.pass_max_curvature)
     # ... unless the object is so near that it stands where the lane is read (just past a curve's exit: else the
     # robot stops before it, or edges round it and turns back into it once it is out of view)
-    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear) & (straight | (ahead < p.pass_near))
+    stopped = (phi[4] <= 0.0) & p.pass_stopped  # the previous command: standing still
+    trigger = (ahead < p.pass_trigger) & (other > ahead + p.pass_clear) & (straight | (ahead < p.pass_near) | stopped)
     pass_left = jnp.maximum(phi[3] - ds, jnp.where(trigger, ahead + p.pass_extra, 0.0))
     # a pass into something nearer than what it passes is called off: back to our lane (or stop before both)
     pass_left = jnp.where((other < ahead) & (other < p.slow), 0.0, pass_left)
