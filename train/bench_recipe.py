@@ -31,7 +31,8 @@ FRAMES = local_cluster.ROOT / "data" / "duckietown_sim" / "train" / "JPEGImages"
 def measure(preset: str, batch_size: int, epochs: int, epoch_size: int, out: Path) -> dict:
     """{"step_s", "images_per_s", "epochs_timed"} of one run of the preset on one device."""
     args = ["--frames", FRAMES, "--out", out, "--init", "random", "--preset", preset, "--batch-size", batch_size,
-            "--epochs", epochs, "--epoch-size", epoch_size, "--workers", 1, "--warmup-epochs", 0]
+            "--epochs", epochs, "--epoch-size", epoch_size, "--workers", 1, "--warmup-epochs", 0,
+            "--warmup-teacher-temp-epochs", 0]  # the schedules shape no step's cost
     (code, _, err), = local_cluster.finish(local_cluster.launch("train.pretrain", args, 1, 1), timeout=3600)
     if code != 0:
         raise RuntimeError(f"train.pretrain --preset {preset} failed: {(err.strip().splitlines() or ['?'])[-1]}")
