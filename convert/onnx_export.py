@@ -105,7 +105,8 @@ def export_graph(net: Deployed, resolution: int, path: Path) -> Path:
 
 def metadata(model, resolution: int) -> dict[str, str]:
     return {onnx_format.FORMAT_KEY: onnx_format.FORMAT, "resolution": str(resolution),
-            "class_names": json.dumps(list(model.class_names)), "backbone": backbones.name(model.config.backbone), "source": json.dumps(model.source)}
+            "class_names": json.dumps(list(model.class_names)), "backbone": backbones.name(model.config.backbone),
+            "source": json.dumps(model.source)}
 
 
 def owner(path: Path) -> str | None:

@@ -56,17 +56,13 @@ def _log_only(path) -> str | None:
 
 def _onnx_pilot(args, ground):
     """--runtime onnxruntime | openvino[-f32]: the ONNX file's policy; ValueError (one line) when it cannot drive."""
-    import importlib.util
-
-    from nav.robot.onnx_policy import onnx_policy
+    from nav.robot.onnx_policy import missing_package, onnx_policy
 
     if args.compute_dtype != "auto":
         raise ValueError(f"--compute-dtype applies to --runtime jax; {args.runtime} picks its own precision "
                          "(openvino-f32 forces float32)")
-    package = {"onnxruntime": "onnxruntime"}.get(args.runtime, "openvino")
-    for module in ("onnx", package):
-        if importlib.util.find_spec(module) is None:
-            raise ValueError(f"--runtime {args.runtime} needs {module}: pip install -e '.[bench]'")
+    if missing := missing_package(args.runtime):
+        raise ValueError(f"--runtime {args.runtime} needs {missing}: pip install -e '.[bench]'")
     if args.run.is_dir():
         raise ValueError(f"--runtime {args.runtime} runs an .onnx file, and {args.run} is a directory (export it: "
                          f"python -m convert.flax_to_onnx --run {args.run} --out MODEL.onnx)")

@@ -24,11 +24,11 @@ import tempfile
 from pathlib import Path
 
 from nav.bench import models as bench_models
+from nav.robot.onnx_policy import RUNTIME_PACKAGES
 
 PEERS = ("torch-compile", "onnxruntime", "openvino-f32", "openvino")
 # The packages each peer imports beyond torch (the `bench` extra of pyproject.toml pins them).
-PEER_PACKAGES = {"torch-compile": (), "onnxruntime": ("onnx", "onnxruntime"), "openvino-f32": ("onnx", "openvino"),
-                 "openvino": ("onnx", "openvino")}
+PEER_PACKAGES = {"torch-compile": (), **RUNTIME_PACKAGES}
 
 
 def missing_package(peer: str) -> str | None:

@@ -197,8 +197,9 @@ def pipeline_navrun(runtime: str, model, r: int) -> Pipeline:
     a = torch.randn(2048, 2048)
 
     def run():
-        run.tmp = tmp  # the file lives as long as the pipeline (OpenVINO may map it)
         return policy(camera)[:2]
+
+    run.tmp = tmp  # the file lives as long as the pipeline (OpenVINO may map it)
 
     return Pipeline(run=run, matmul=lambda: a @ a, info=policy.info | {"threads": torch.get_num_threads()})
 

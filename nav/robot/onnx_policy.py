@@ -23,8 +23,19 @@ import numpy as np
 from convert.onnx_format import INPUT, OnnxModelError, read_metadata
 from vitjax import controller, image_resize, preprocess
 from vitjax.classes import CLASS_NAMES
+from vitjax.resolution import PATCH
 
 RUNTIMES = ("onnxruntime", "openvino", "openvino-f32")
+# The packages each runtime imports (the `bench` extra of pyproject.toml pins them).
+RUNTIME_PACKAGES = {"onnxruntime": ("onnx", "onnxruntime"), "openvino": ("onnx", "openvino"),
+                    "openvino-f32": ("onnx", "openvino")}
+
+
+def missing_package(runtime: str) -> str | None:
+    """The first package `runtime` needs that does not import here, or None."""
+    import importlib.util
+
+    return next((m for m in RUNTIME_PACKAGES[runtime] if importlib.util.find_spec(m) is None), None)
 
 
 def open_runtime(path: Path, runtime: str, threads: int | None = None, outputs=("labels",)):
@@ -95,7 +106,7 @@ class OnnxPolicy:
     def __call__(self, frame: np.ndarray):
         x = np.asarray(_prepare(frame, self.resolution))
         (labels,) = self._run(x)
-        g = self.resolution // 8
+        g = self.resolution // PATCH  # both backbones give one class per 8 x 8 patch
         class_map = np.asarray(labels, np.int32).reshape(g, g)
         self.phi, out = _steer(class_map, self.phi, self.config, frame.shape[1] / frame.shape[0])
         out["class_map"] = class_map
