@@ -19,7 +19,8 @@ rules). --layout random --seed K (obstacles) moves the map's road objects to ran
 (nav/closedloop/layouts.py: a pure function of map and seed, recorded in the JSON). Held-out conditions:
 --distortion gives the camera the simulator's fisheye distortion (as a real Duckiebot's and AIDO's), --domain-rand
 randomises lighting and textures (gym-duckietown's domain randomisation, fixed per episode). A --run model
-drives in bf16 where that is fast (--compute-dtype auto). --laps N drives N // 2 outer laps then the rest inner
+drives with the compute dtype and attention that run fastest on this machine (--compute-dtype / --attention
+auto: timed at first use, cached, recorded in the JSON). --laps N drives N // 2 outer laps then the rest inner
 (5 = the paper's 2 outer + 3 inner), one episode per direction, each started on the painted lane centre of
 the loop's first straight tile (moved along while an obstacle is within 0.6 m ahead); --outer/--inner set
 them directly. A lap is one loop length of progress along the road axis (nav/closedloop/infractions.py: Track,
@@ -64,7 +65,7 @@ from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
 from vitjax import controller
 from vitjax.atomic_dir import atomic_directory, check_output
-from vitjax.execution import DRIVING_DTYPES, driving_dtype
+from vitjax.fastest import ATTENTION_FLAGS, DTYPE_FLAGS
 from vitjax.resolution import resolution_error
 
 MODULE = "nav.evaluate"
@@ -141,9 +142,12 @@ def _parser() -> _Parser:
     p.add_argument("--scene", choices=sorted(harness.SCENES), default="lane")
     p.add_argument("--map", help="a map of sim/maps (default: the scene's training map; held out: "
                                  + ", ".join(f"{k} {v}" for k, v in harness.HELD_OUT.items()) + ")")
-    p.add_argument("--compute-dtype", choices=DRIVING_DTYPES, default="auto",
-                   help="--run: ViT matmuls in bfloat16 (f32 accumulation) or float32; auto (default): bf16 on a "
-                        "GPU/TPU or a CPU with AVX512-BF16/AMX, else float32")
+    p.add_argument("--compute-dtype", choices=DTYPE_FLAGS, default="auto",
+                   help="--run: ViT matmuls in bfloat16 (f32 accumulation) or float32; auto (default): whichever "
+                        "runs fastest here, timed at first use and cached (vitjax/fastest.py)")
+    p.add_argument("--attention", choices=ATTENTION_FLAGS, default="auto",
+                   help="--run: jax, or ffi (the fused C++ kernel, float32 on the CPU); auto (default): timed "
+                        "with --compute-dtype")
     p.add_argument("--laps", type=int, default=5, help="N // 2 outer laps, the rest inner (default 5)")
     p.add_argument("--outer", type=int, help="outer laps (overrides --laps)")
     p.add_argument("--inner", type=int, help="inner laps (overrides --laps)")
@@ -268,11 +272,18 @@ def _model_driver(p, a) -> Driver:
         model = vitjax.load(a.run)
     except (CheckpointFormatError, OSError) as e:
         p.error(str(e))
-    dtype = driving_dtype(a.compute_dtype)
-    policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=dtype, form=a.controller,
-                        **_speed(a))
+    from vitjax import fastest
+
+    try:
+        choice = fastest.resolve(model, a.resolution, a.compute_dtype, a.attention)
+    except ValueError as e:
+        p.error(str(e))
+    print(f"nav.evaluate: {fastest.summary(choice)}", file=sys.stderr, flush=True)
+    policy = vit_policy(model, task=a.scene, resolution=a.resolution, compute_dtype=choice["compute_dtype"],
+                        attention=choice["attention"], form=a.controller, **_speed(a))
     return Driver(policy, backbones.name(model.config.backbone), a.resolution or model.resolution,
-                  extra={"compute_dtype": dtype or "float32",
+                  extra={"compute_dtype": choice["compute_dtype"] or "float32", "attention": choice["attention"],
+                         "execution_choice": {k: choice[k] for k in ("winner", "chosen_by", "ms")},
                          "controller": dataclasses.asdict(policy.pilot.config.controller)})
 
 

@@ -31,7 +31,7 @@ from pathlib import Path
 from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
 from nav.robot.onnx_policy import RUNTIMES
 from vitjax.controller import FORMS
-from vitjax.execution import DRIVING_DTYPES, driving_dtype
+from vitjax.fastest import ATTENTION_FLAGS, DTYPE_FLAGS
 from vitjax.ground_control import GroundParams
 
 
@@ -61,6 +61,8 @@ def _onnx_pilot(args, ground):
     if args.compute_dtype != "auto":
         raise ValueError(f"--compute-dtype applies to --runtime jax; {args.runtime} picks its own precision "
                          "(openvino-f32 forces float32)")
+    if args.attention != "auto":
+        raise ValueError(f"--attention applies to --runtime jax; {args.runtime} runs its own attention")
     if missing := missing_package(args.runtime):
         raise ValueError(f"--runtime {args.runtime} needs {missing}: pip install -e '.[bench]'")
     if args.run.is_dir():
@@ -89,9 +91,12 @@ def main(argv=None) -> int:
     parser.add_argument("--form", choices=FORMS, default="proportional",
                         help="controller: the authors' proportional (default) or integrating form, or ground "
                              "(vitjax/ground_control.py: lane model, speed law, passing)")
-    parser.add_argument("--compute-dtype", choices=DRIVING_DTYPES, default="auto",
-                        help="ViT matmuls: bfloat16 (f32 accumulation) or float32; auto (default): bf16 on a GPU/TPU "
-                             "or a CPU with AVX512-BF16/AMX, else float32")
+    parser.add_argument("--compute-dtype", choices=DTYPE_FLAGS, default="auto",
+                        help="ViT matmuls: bfloat16 (f32 accumulation) or float32; auto (default): whichever runs "
+                             "fastest here, timed at first use and cached (vitjax/fastest.py)")
+    parser.add_argument("--attention", choices=ATTENTION_FLAGS, default="auto",
+                        help="jax, or ffi (the fused C++ kernel, float32 on the CPU); auto (default): timed with "
+                             "--compute-dtype")
     parser.add_argument("--rate", type=float, default=15.0, help="loop rate in Hz")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
@@ -123,8 +128,14 @@ def main(argv=None) -> int:
                 check_output(check_writable(path, flag), overwrite=True, owner=owner, inputs=inputs, flag=flag)
         ground = GroundParams(period=1.0 / args.rate)  # its state moves at the loop rate
         if args.runtime == "jax":
-            pilot = policy.vit_policy(vitjax.load(args.run), task=args.task, resolution=args.resolution,
-                                      form=args.form, compute_dtype=driving_dtype(args.compute_dtype), ground=ground)
+            from vitjax import fastest
+
+            model = vitjax.load(args.run)
+            choice = fastest.resolve(model, args.resolution, args.compute_dtype, args.attention)
+            log(fastest.summary(choice))
+            pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
+                                      compute_dtype=choice["compute_dtype"], attention=choice["attention"],
+                                      ground=ground)
         else:
             pilot = _onnx_pilot(args, ground)
         if args.source.startswith("duckiebot:"):

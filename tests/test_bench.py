@@ -41,19 +41,26 @@ def test_tiny_benchmark_writes_json(tmp_path):
     assert "ViT 1 block" in proc.stdout
 
 
-def test_ffi_row_times_the_fused_kernel_beside_jax(tmp_path):
-    """--ffi: a third vitjax worker with the fused attention kernel, its build status in the row, paired too."""
+def test_ffi_and_auto_rows_time_the_kernel_and_the_measured_choice_beside_jax(tmp_path):
+    """--ffi: a vitjax worker with the fused attention kernel, its build status in the row, paired too; --auto:
+    one with what vitjax.fastest picks (timed in the worker), its choice in the row."""
+    from vitjax import fastest
     from vitjax.kernels import attention_ffi
 
     out = tmp_path / "bench.json"
     cmd = [sys.executable, "-m", "nav.bench", "--depths", "1", "--resolutions", "64", "--reps", "1", "--ffi",
-           "--json", str(out)]
+           "--auto", "--json", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     (row,) = json.loads(out.read_text())["rows"]
     ffi = row["vitjax-ffi"]
     assert ffi["images_per_s"] > 0 and len(ffi["times_s"]) == 1 and row["vitjax"]["attention"] == "jax"
     assert ffi["attention"] == attention_ffi.status() and "ffi im/s" in proc.stdout
+    auto = row["vitjax-auto"]
+    assert auto["images_per_s"] > 0 and auto["auto"]["chosen_by"] in ("measured", "cached")
+    assert set(auto["auto"]["ms"]) == set(fastest.candidates()) and auto["auto"]["winner"] in auto["auto"]["ms"]
+    assert auto["attention"] == (ffi["attention"] if auto["auto"]["winner"] == "float32+ffi" else "jax")
+    assert "auto im/s" in proc.stdout
 
 
 def test_flop_count_matches_a_hand_count():

@@ -72,18 +72,3 @@ def test_bf16_is_one_argument_and_covers_the_head(params, tmp_path):
     assert pilot.config.execution.compute_dtype == "bfloat16"
     assert pilot.params["model"]["head"]["0"]["kernel"].dtype == jnp.bfloat16
     assert nav.pilot(bf16, resolution=32, compute_dtype=None).config.execution == bf16.execution
-
-
-def test_driving_dtype_auto_follows_the_cpu_flags(tmp_path, monkeypatch):
-    with_amx, without = tmp_path / "amx", tmp_path / "plain"
-    with_amx.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f amx_bf16 amx_tile\n")
-    without.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n")
-    assert execution.bf16_is_fast(str(with_amx)) and not execution.bf16_is_fast(str(without))
-    assert not execution.bf16_is_fast(str(tmp_path / "absent"))  # no way to tell: the exact path
-    monkeypatch.setattr(execution, "bf16_is_fast", lambda: True)
-    assert execution.driving_dtype("auto") == "bfloat16"
-    monkeypatch.setattr(execution, "bf16_is_fast", lambda: False)
-    assert execution.driving_dtype("auto") is None
-    assert execution.driving_dtype("float32") is None and execution.driving_dtype("bfloat16") == "bfloat16"
-    with pytest.raises(ValueError, match="--compute-dtype must be one of auto, float32, bfloat16, got 'f16'"):
-        execution.driving_dtype("f16")

@@ -42,3 +42,42 @@ def test_a_broken_cache_is_measured_over(tiny, tmp_path, monkeypatch):
     choice = fastest.choose(tiny, 64, rounds=1)
     assert not choice["cached"] and choice["winner"] in fastest.CANDIDATES
     assert json.loads((tmp_path / "fastest.json").read_text())  # rewritten whole
+
+
+def test_flags_that_name_one_candidate_time_nothing(tiny, tmp_path, monkeypatch):
+    monkeypatch.setenv("VITJAX_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setattr(fastest, "measure", lambda *a, **k: pytest.fail("nothing to measure"))
+    f32 = fastest.resolve(tiny, 64, "float32", "jax")
+    assert (f32["compute_dtype"], f32["attention"], f32["chosen_by"], f32["ms"]) == (None, "jax", "flags", {})
+    bf16 = fastest.resolve(tiny, 64, "bfloat16", "auto")  # the kernel is float32 only: bf16 leaves one candidate
+    assert (bf16["compute_dtype"], bf16["attention"], bf16["winner"]) == ("bfloat16", "jax", "bfloat16")
+    ffi = fastest.resolve(tiny, 64, "auto", "ffi")  # named, it stays a candidate where the kernel cannot build
+    assert (ffi["compute_dtype"], ffi["attention"], ffi["winner"]) == (None, "ffi", "float32+ffi")
+    assert fastest.summary(f32) == "runs float32 (as the flags say)"
+    assert not (tmp_path / "fastest.json").exists()
+
+
+def test_auto_measures_among_what_the_fixed_flag_leaves(tiny, tmp_path, monkeypatch):
+    monkeypatch.setenv("VITJAX_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setattr(attention_ffi, "available", lambda: True)  # the pool, not the kernel, is under test
+    seen = []
+    monkeypatch.setattr(fastest, "measure", lambda m, r, rounds, among: seen.append(among) or
+                        {name: 2.0 if name == "float32+ffi" else 3.0 for name in among})
+    choice = fastest.resolve(tiny, None, "float32", "auto")
+    assert seen == [["float32", "float32+ffi"]] and choice["winner"] == "float32+ffi"
+    assert (choice["compute_dtype"], choice["attention"], choice["chosen_by"]) == (None, "ffi", "measured")
+    assert fastest.summary(choice) == "runs float32+ffi, the fastest here (measured: float32+ffi 2.0 ms, float32 3.0 ms)"
+    assert fastest.resolve(tiny, 64, "float32", "auto")["chosen_by"] == "cached" and len(seen) == 1
+    fastest.resolve(tiny, 64, "auto", "auto")  # another pool, another entry
+    assert seen[-1] == ["bfloat16", "float32", "float32+ffi"]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (("float16", "auto"), "--compute-dtype must be one of auto, float32, bfloat16, got 'float16'"),
+    (("auto", "flash"), "--attention must be one of auto, jax, ffi, got 'flash'"),
+    (("bfloat16", "ffi"), "--compute-dtype bfloat16 with --attention ffi: the fused attention kernel runs float32 only"),
+])
+def test_a_pair_no_candidate_is_refused_in_one_line(tiny, flags, message):
+    with pytest.raises(ValueError) as e:
+        fastest.resolve(tiny, 64, *flags)
+    assert str(e.value) == message

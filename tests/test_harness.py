@@ -341,9 +341,7 @@ def test_cli_drives_a_trained_model_directory(trained_run, tmp_path):
 
 @needs_sim
 def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
-    """The sim recipe's model on the map no training frame comes from, bf16 where the CPU has it (auto)."""
-    from vitjax.execution import driving_dtype
-
+    """The sim recipe's model on the map no training frame comes from, in what runs fastest here (auto)."""
     out_json = tmp_path / "held_out.json"
     r = run_cli("--run", str(trained_run), "--scene", "lane", "--map", "vitjax_heldout", "--outer", "1",
                 "--resolution", "64", "--sim-resolution", "160x120", "--max-seconds", "20", "--latency-frames", "2",
@@ -351,7 +349,10 @@ def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out_json.read_text())
     assert data["map"] == "vitjax_heldout" and data["model"] == "vit-1"
-    assert data["compute_dtype"] == (driving_dtype("auto") or "float32")
+    choice = data["execution_choice"]  # measured here (or read back from this machine's cache)
+    assert choice["chosen_by"] in ("measured", "cached") and choice["winner"] == min(choice["ms"], key=choice["ms"].get)
+    assert (data["compute_dtype"], data["attention"]) == {"float32": ("float32", "jax"), "bfloat16": (
+        "bfloat16", "jax"), "float32+ffi": ("float32", "ffi")}[choice["winner"]]
     (run,) = data["runs"]
     # 20 s x 30 fps = 600 frames, the last command's hold (2 frames) may run one over; or a lap within them
     assert run["completed"] == 1 or (600 <= run["steps"] <= 601 and run["laps"][-1]["unfinished"])

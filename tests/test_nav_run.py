@@ -27,7 +27,7 @@ def frames(n=3):
     return [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(n)]
 
 
-def test_folder_source(model_dir, tmp_path):
+def test_folder_source(model_dir, tmp_path, capsys):
     folder = tmp_path / "frames"
     folder.mkdir()
     for i, f in enumerate(frames()):
@@ -36,6 +36,8 @@ def test_folder_source(model_dir, tmp_path):
     code = nav_run.main(["--run", str(model_dir), "--source", str(folder), "--rate", "50", "--commands", str(log),
                          "--record", str(video)])
     assert code == 0
+    runs = [line for line in capsys.readouterr().err.splitlines() if line.startswith("nav.run: runs ")]
+    assert len(runs) == 1 and "the fastest here" in runs[0]  # auto: timed (or read from this machine's cache)
     commands = [json.loads(line) for line in log.read_text().splitlines()]
     assert len(commands) == 4 and (commands[-1]["v"], commands[-1]["omega"]) == (0.0, 0.0)
     assert all(c["v"] in (0.0, pytest.approx(0.22)) and np.isfinite(c["omega"]) for c in commands[:3])  # 0: hand stop
@@ -87,3 +89,11 @@ def test_bad_source(model_dir, tmp_path, capsys, source, fragment):
 def test_missing_model(tmp_path, capsys):
     assert nav_run.main(["--run", str(tmp_path), "--source", "0"]) == 2
     assert "holds no trained model" in capsys.readouterr().err
+
+
+def test_a_dtype_the_kernel_cannot_run_is_refused_before_the_source_opens(model_dir, tmp_path, capsys):
+    code = nav_run.main(["--run", str(model_dir), "--source", str(tmp_path / "absent"), "--compute-dtype", "bfloat16",
+                         "--attention", "ffi"])
+    err = capsys.readouterr().err
+    assert code == 2 and err == ("nav.run: error: --compute-dtype bfloat16 with --attention ffi: the fused attention "
+                                 "kernel runs float32 only\n")

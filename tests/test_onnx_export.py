@@ -125,6 +125,8 @@ def test_nav_run_drives_a_recorded_folder_on_onnxruntime(exported, tmp_path):
      f"was exported for {R}x{R}, not --resolution 128"),
     (lambda run, onnx: ["--run", str(onnx), "--runtime", "openvino", "--compute-dtype", "float32"],
      "--compute-dtype applies to --runtime jax"),
+    (lambda run, onnx: ["--run", str(onnx), "--runtime", "onnxruntime", "--attention", "ffi"],
+     "--attention applies to --runtime jax"),
     (lambda run, onnx: ["--run", str(run / "model.json"), "--runtime", "onnxruntime"], "is not an ONNX file"),
 ])
 def test_nav_run_refuses_what_an_onnx_runtime_cannot_drive(vit_run, exported, tmp_path, capsys, args, message):

@@ -29,6 +29,21 @@ def test_parts_shares_and_json(tmp_path, capsys):
     assert "vit1" in capsys.readouterr().out
 
 
+def test_ffi_row_gives_the_kernel_whole_and_its_rate_beside_the_dense_matmuls(tmp_path):
+    from vitjax.kernels import attention_ffi
+
+    argv = ["--depths", "1", "--resolutions", "32", "--reps", "2", "--rounds", "2", "--ffi", "--json",
+            str(tmp_path / "p.json")]
+    assert profile_step.main(argv) == 0
+    (row,) = json.loads((tmp_path / "p.json").read_text())["rows"]
+    att = row["attention"]
+    assert att["impl"] == "ffi" and att["status"] == attention_ffi.status()
+    assert row["parts_s"]["softmax"] == 0 and row["parts_s"]["attention_mm"] == att["s"]  # one call does both
+    assert att["gflops"] == pytest.approx(4 * 17**2 * 384 / att["s"] / 1e9) and att["share"] == pytest.approx(
+        att["s"] / row["step_s"])
+    assert row["dense_gflops"] == pytest.approx(2 * 17 * (4 * 384**2 + 2 * 384 * 1536) / row["parts_s"]["dense"] / 1e9)
+
+
 def test_attention_matmuls_are_the_attention_without_softmax():
     import jax
     import numpy as np
@@ -49,6 +64,7 @@ def test_attention_matmuls_are_the_attention_without_softmax():
     (["--depths", "13"], "--depths: a ViT depth must be 1..12, got 13"),
     (["--reps", "0"], "--reps must be >= 1, got 0"),
     (["--rounds", "0"], "--rounds must be >= 1, got 0"),
+    (["--ffi", "--bf16"], "--ffi and --bf16: the fused attention kernel runs float32 only"),
     (["--json", "/nonexistent/dir/p.json"], "--json /nonexistent/dir/p.json: no such directory"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys):

@@ -61,33 +61,3 @@ def resolve(execution: Execution | None) -> Execution:
         raise TypeError(f"execution must be a vitjax.execution.Execution, got {type(execution).__name__}")
     return execution
 
-
-# CPU features with a bf16 matmul path (AVX512-BF16 dot products, AMX tiles); without them bf16 is emulated
-# and slower than float32.
-BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
-DRIVING_DTYPES = ("auto", "float32", "bfloat16")  # what a driving CLI's --compute-dtype takes
-
-
-def bf16_is_fast(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """Whether bf16 matmuls beat float32 here: on a GPU/TPU always, on a CPU when it has BF16_CPU_FLAGS."""
-    import jax
-
-    if jax.default_backend() != "cpu":
-        return True
-    try:
-        with open(cpuinfo) as f:
-            flags = {word for line in f if line.startswith("flags") for word in line.split(":", 1)[1].split()}
-    except OSError:  # not Linux: no way to tell, so the exact path
-        return False
-    return any(flag in flags for flag in BF16_CPU_FLAGS)
-
-
-def driving_dtype(choice: str) -> str | None:
-    """--compute-dtype auto|float32|bfloat16 -> the compute_dtype a pilot takes: auto = bf16 where it is fast
-    (a command a frame or two after the image, rather than three or four), else float32 (None)."""
-    if choice not in DRIVING_DTYPES:
-        raise ValueError(f"--compute-dtype must be one of {', '.join(DRIVING_DTYPES)}, got {choice!r}")
-    if choice == "auto":
-        return "bfloat16" if bf16_is_fast() else None
-    return None if choice == "float32" else choice
-

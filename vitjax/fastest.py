@@ -4,6 +4,10 @@
     choice = fastest.choose(model, resolution=240)   # {"compute_dtype": None | "bfloat16", "attention": "jax" |
                                                      #  "ffi", "ms": {candidate: median ms}, "cached": bool}
     pilot = nav.pilot(model, resolution=240, compute_dtype=choice["compute_dtype"], attention=choice["attention"])
+    choice = fastest.resolve(model, 240, compute_dtype="auto", attention="jax")   # a driving CLI's two flags
+
+`resolve` is what `nav.run` and `nav.evaluate` call for --compute-dtype / --attention: a flag that names a value
+fixes it, and `auto` measures among the candidates the fixed flags leave (none to measure when one is left).
 
 Each candidate (float32 with the JAX attention, bf16 matmuls, float32 with the fused C++ attention kernel where
 it builds) runs `nav.step` on a blank 480x640 camera frame: one call to compile, then `rounds` rounds of a
@@ -28,13 +32,15 @@ from vitjax import nav
 from vitjax.kernels import attention_ffi, build
 
 CANDIDATES = {"float32": (None, "jax"), "bfloat16": ("bfloat16", "jax"), "float32+ffi": (None, "ffi")}
+DTYPE_FLAGS = ("auto", "float32", "bfloat16")  # what a driving CLI's --compute-dtype takes
+ATTENTION_FLAGS = ("auto", "jax", "ffi")  # and its --attention
 FRAME_SHAPE = (480, 640, 3)
 
 
-def _key(model, resolution: int) -> str:
+def _key(model, resolution: int, among) -> str:
     source = (build.HERE / f"{attention_ffi.KERNEL}.cc").read_bytes()
     parts = [repr(model.config), str(resolution), jax.__version__, jax.default_backend(), build.cpu_flags(),
-             hashlib.sha256(source).hexdigest()[:16]]
+             hashlib.sha256(source).hexdigest()[:16], ",".join(sorted(among))]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
 
 
@@ -66,11 +72,14 @@ def candidates() -> dict:
     return {k: v for k, v in CANDIDATES.items() if v[1] != "ffi" or attention_ffi.available()}
 
 
-def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2) -> dict:
-    """Median ms per nav.step of each candidate, interleaved round by round."""
+def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2, among=None) -> dict:
+    """Median ms per nav.step of each candidate (of `among`, default all this machine runs), interleaved round by
+    round."""
     frame = jax.device_put(np.zeros(FRAME_SHAPE, np.uint8))
     steps = {}
     for name, (dtype, attention) in candidates().items():
+        if among is not None and name not in among:
+            continue
         pilot = nav.pilot(model, resolution=resolution, compute_dtype=dtype, attention=attention)
         phi = nav.initial_state(pilot)
         steps[name] = (pilot, phi)
@@ -86,15 +95,50 @@ def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2) -> di
     return {name: round(1e3 * float(np.median(t)), 3) for name, t in times.items()}
 
 
-def choose(model, resolution: int, rounds: int = 5) -> dict:
-    """The fastest candidate for `model` at `resolution` on this machine (measured once, then cached)."""
-    key = _key(model, resolution)
+def choose(model, resolution: int, rounds: int = 5, among=None) -> dict:
+    """The fastest candidate (of `among`, default all) for `model` at `resolution` on this machine (measured once,
+    then cached)."""
+    among = sorted(candidates() if among is None else among)
+    key = _key(model, resolution, among)
     cached = _read_cache().get(key)
-    if isinstance(cached, dict) and cached.get("winner") in CANDIDATES:
+    if isinstance(cached, dict) and cached.get("winner") in among:
         ms, winner, was_cached = cached.get("ms", {}), cached["winner"], True
     else:
-        ms = measure(model, resolution, rounds)
+        ms = measure(model, resolution, rounds, among=among)
         winner, was_cached = min(ms, key=ms.get), False
         _write_cache(key, {"winner": winner, "ms": ms})
     dtype, attention = CANDIDATES[winner]
     return {"compute_dtype": dtype, "attention": attention, "winner": winner, "ms": ms, "cached": was_cached}
+
+
+def resolve(model, resolution: int | None, compute_dtype: str = "auto", attention: str = "auto") -> dict:
+    """A driving CLI's --compute-dtype and --attention as a pilot's arguments, plus what decided them:
+    {"compute_dtype": None | "bfloat16", "attention": "jax" | "ffi", "winner": a CANDIDATES name,
+     "chosen_by": "flags" | "measured" | "cached", "ms": {candidate: median ms} (empty when nothing was timed)}.
+    ValueError (one line) for an unknown value or a pair no candidate is (the kernel runs float32 only). An
+    explicit --attention ffi stays a candidate where the kernel cannot build: the pilot then runs the JAX
+    attention and attention_ffi.status() says so."""
+    if compute_dtype not in DTYPE_FLAGS:
+        raise ValueError(f"--compute-dtype must be one of {', '.join(DTYPE_FLAGS)}, got {compute_dtype!r}")
+    if attention not in ATTENTION_FLAGS:
+        raise ValueError(f"--attention must be one of {', '.join(ATTENTION_FLAGS)}, got {attention!r}")
+    pool = CANDIDATES if attention == "ffi" else candidates()
+    among = [name for name, (d, a) in pool.items()
+             if compute_dtype in ("auto", d or "float32") and attention in ("auto", a)]
+    if not among:
+        raise ValueError(f"--compute-dtype {compute_dtype} with --attention {attention}: the fused attention "
+                         "kernel runs float32 only")
+    if len(among) == 1:
+        d, a = CANDIDATES[among[0]]
+        return {"compute_dtype": d, "attention": a, "winner": among[0], "chosen_by": "flags", "ms": {}}
+    choice = choose(model, model.resolution if resolution is None else resolution, among=among)
+    return {"compute_dtype": choice["compute_dtype"], "attention": choice["attention"], "winner": choice["winner"],
+            "chosen_by": "cached" if choice["cached"] else "measured", "ms": choice["ms"]}
+
+
+def summary(choice: dict) -> str:
+    """One line for a CLI's log: which candidate runs and why."""
+    if choice["chosen_by"] == "flags":
+        return f"runs {choice['winner']} (as the flags say)"
+    times = ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(choice["ms"].items(), key=lambda kv: kv[1]))
+    return f"runs {choice['winner']}, the fastest here ({choice['chosen_by']}: {times})"

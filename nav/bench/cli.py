@@ -51,7 +51,8 @@ TORCH_960_GB = 21
 COLUMNS = (("vitjax im/s", 11, "vitjax", "images_per_s", ".2f"), ("torch im/s", 10, "torch", "images_per_s", ".2f"),
            ("ratio", 5, "vitjax", "ratio", ".2f"), ("bf16 im/s", 9, "vitjax-bf16", "images_per_s", ".2f"),
            ("ratio", 5, "vitjax-bf16", "ratio", ".2f"), ("ffi im/s", 8, "vitjax-ffi", "images_per_s", ".2f"),
-           ("ratio", 5, "vitjax-ffi", "ratio", ".2f"), ("jax MB", 6, "vitjax", "peak_rss_mb", ".0f"),
+           ("ratio", 5, "vitjax-ffi", "ratio", ".2f"), ("auto im/s", 9, "vitjax-auto", "images_per_s", ".2f"),
+           ("jax MB", 6, "vitjax", "peak_rss_mb", ".0f"),
            ("torch MB", 8, "torch", "peak_rss_mb", ".0f"), ("GFLOP/s", 7, "vitjax", "gflops", ".1f"),
            ("matmul", 6, "vitjax", "matmul_gflops", ".1f"), ("share", 5, "vitjax", "share_of_matmul", ".0%"))
 
@@ -73,6 +74,8 @@ def parse_args(argv):
     parser.add_argument("--torch-960", action="store_true", help="also run PyTorch at 960 (~21 GB)")
     parser.add_argument("--bf16", action="store_true", help="also time vitjax with bf16 matmuls (f32 accumulation)")
     parser.add_argument("--ffi", action="store_true", help="also time vitjax f32 with the fused C++ attention kernel")
+    parser.add_argument("--auto", action="store_true",
+                        help="also time what --compute-dtype/--attention auto picks here (vitjax/fastest.py)")
     parser.add_argument("--peers", action="store_true",
                         help="also time torch.compile, ONNX Runtime and OpenVINO (pip install -e '.[bench]')")
     parser.add_argument("--json", type=Path, default=None)
@@ -117,7 +120,8 @@ def main(argv=None) -> int:
 
 def measure(model, r: int, args) -> dict:
     """One Table I row: vitjax (and bf16) paired with eager PyTorch, then, with --peers, with the peers."""
-    frameworks = ["vitjax"] + (["vitjax-bf16"] if args.bf16 else []) + (["vitjax-ffi"] if args.ffi else [])
+    frameworks = ["vitjax"] + [fw for fw, on in (("vitjax-bf16", args.bf16), ("vitjax-ffi", args.ffi),
+                                                  ("vitjax-auto", args.auto)) if on]
     torch_runs = not args.no_torch and (r < 960 or args.torch_960 or not bench_models.is_vit(model))
     frameworks += ["torch"] if torch_runs else []
     key = {"depth": model} if bench_models.is_vit(model) else {"arch": model}

@@ -38,7 +38,9 @@ FRAME_FILE = ROOT / "nav" / "assets" / "duckietown_frame.jpg"
 # Every pipeline runs the project's controller: the deployed lane controller (the PyTorch side re-does it in numpy).
 # The networks (the four backbones with the authors' MLP head) are in nav/bench/models.py.
 CONTROL = controller.ControllerConfig(task="lane")
-VITJAX = ("vitjax", "vitjax-bf16", "vitjax-ffi")  # f32, bf16 matmuls, f32 with the fused attention kernel
+# f32, bf16 matmuls, f32 with the fused attention kernel, and what `auto` picks (vitjax/fastest.py, timed in the
+# worker before its rounds)
+VITJAX = ("vitjax", "vitjax-bf16", "vitjax-ffi", "vitjax-auto")
 # nav.run --runtime R: an ONNX runtime inside vitjax's per-frame pipeline (nav/robot/onnx_policy.py), one per peer
 NAVRUN = {"navrun-onnxruntime": "onnxruntime", "navrun-openvino": "openvino", "navrun-openvino-f32": "openvino-f32"}
 FRAMEWORKS = (*VITJAX, "torch", *PEERS, *NAVRUN)
@@ -78,16 +80,22 @@ def frame():
 
 def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None, attention: str = "jax") -> Pipeline:
     """`vitjax.nav.step` on the bundled frame (random weights of seed 0), with its device memory and both matmuls;
-    attention="ffi": the fused C++ attention kernel (its build status goes into `info`)."""
+    attention="ffi": the fused C++ attention kernel (its build status goes into `info`); compute_dtype and
+    attention "auto": what vitjax.fastest picks here (its choice goes into `info`)."""
     import jax
 
-    from vitjax import nav, segmenter
+    from vitjax import fastest, nav, segmenter
     from vitjax.kernels import attention_ffi
 
     cfg = bench_models.segmenter_config(model_token)
     key = jax.random.key(0)
     params = segmenter.init(key, cfg)
     model = segmenter.Segmenter(params, cfg, CLASS_NAMES, r, {})
+    auto = {}
+    if compute_dtype == "auto":
+        choice = fastest.resolve(model, r, "auto", "auto")
+        compute_dtype, attention = choice["compute_dtype"], choice["attention"]
+        auto = {"auto": {k: choice[k] for k in ("winner", "chosen_by", "ms")}}
     pilot = nav.pilot(model, task=CONTROL.task, resolution=r, compute_dtype=compute_dtype, attention=attention)
     camera, phi = jax.device_put(frame()), nav.initial_state()
     a = jax.random.normal(key, (2048, 2048))
@@ -104,7 +112,7 @@ def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None, atten
 
     trained = {k: v for k, v in params.items() if k != backbones.STATS}  # running statistics are not parameters
     info = {"device": str(jax.devices()[0]), "params": param_tree.param_count(trained), "jax": jax.__version__,
-            "attention": attention_ffi.status() if attention == "ffi" else "jax"}
+            "attention": attention_ffi.status() if attention == "ffi" else "jax", **auto}
     return Pipeline(run=lambda: jax.block_until_ready(nav.step(pilot, camera, phi)),
                     matmul=lambda: mm(a).block_until_ready(), info=info, memory=memory,
                     matmul_bf16=lambda: mm16(a16).block_until_ready())
@@ -212,8 +220,9 @@ def build(framework: str, model, r: int) -> Pipeline:
         return pipeline_torch(model, r)
     if framework in PEERS:
         return pipeline_peer(framework, model, r)
-    return pipeline_vitjax(model, r, "bfloat16" if framework == "vitjax-bf16" else None,
-                           "ffi" if framework == "vitjax-ffi" else "jax")
+    dtype, attention = {"vitjax-bf16": ("bfloat16", "jax"), "vitjax-ffi": (None, "ffi"),
+                        "vitjax-auto": ("auto", "auto")}.get(framework, (None, "jax"))
+    return pipeline_vitjax(model, r, dtype, attention)
 
 
 def serve(framework: str, model, r: int) -> int:
