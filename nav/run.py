@@ -130,12 +130,8 @@ def main(argv=None) -> int:
         if args.runtime == "jax":
             from vitjax import fastest
 
+            fastest.pool(args.compute_dtype, args.attention)  # a pair no candidate is: refused before anything opens
             model = vitjax.load(args.run)
-            choice = fastest.resolve(model, args.resolution, args.compute_dtype, args.attention)
-            log(fastest.summary(choice))
-            pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
-                                      compute_dtype=choice["compute_dtype"], attention=choice["attention"],
-                                      ground=ground)
         else:
             pilot = _onnx_pilot(args, ground)
         if args.source.startswith("duckiebot:"):
@@ -147,6 +143,17 @@ def main(argv=None) -> int:
     except (ValueError, SimError) as e:  # SourceError, CheckpointFormatError, bad config or output path
         print(f"nav.run: error: {e}", file=sys.stderr)
         return EXIT_REFUSED
+    if args.runtime == "jax":  # timed (or read from the cache) once the source is known to open
+        try:
+            choice = fastest.resolve(model, args.resolution, args.compute_dtype, args.attention)
+            pilot = policy.vit_policy(model, task=args.task, resolution=args.resolution, form=args.form,
+                                      compute_dtype=choice["compute_dtype"], attention=choice["attention"],
+                                      ground=ground)
+        except ValueError as e:  # a resolution the model cannot take
+            source.close()
+            print(f"nav.run: error: {e}", file=sys.stderr)
+            return EXIT_REFUSED
+        log(fastest.summary(choice))
     if isinstance(source, frame_sources.SimDrive):
         wheels = source
     elif args.source.startswith("duckiebot:"):  # the robot's wheels; --commands also logs what they were sent

@@ -16,7 +16,8 @@
 #                                               # (results/closed_loop/layouts/ROW_vitjax_heldout_obstacles_layoutK.json)
 #
 # Maps: lane scene on vitjax_loop (training) and vitjax_heldout; obstacles scene on vitjax_obstacles (training)
-# and vitjax_heldout_obstacles. The ViT rows need runs/sim (train.run --preset sim) and runs/cpu (--preset cpu).
+# and vitjax_heldout_obstacles. The ViT rows need runs/sim (train.run --preset sim) and runs/cpu (--preset cpu);
+# the *_hard rows runs/sim_hard (--preset sim on make_dataset sim --poses hard --dress-objects, README Training).
 # Camera 320x240 (what a 240 input sees), 640x480 for the 480 input; the privileged driver reads no camera and
 # runs at 160x120. The ViT rows hold each command for its measured compute time, so run them on an otherwise idle
 # machine (a loaded CPU drives worse); the baselines take a few ms per frame, one frame on an idle machine, and
@@ -44,6 +45,9 @@ row_args() {  # the nav.evaluate arguments of a row
     vit1_240_ground) echo "--run runs/sim --resolution 240 --controller ground --sim-resolution 320x240" ;;
     vit1_240_ground_distortion) echo "--run runs/sim --resolution 240 --controller ground --distortion --sim-resolution 320x240" ;;
     vit1_240_ground_domainrand) echo "--run runs/sim --resolution 240 --controller ground --domain-rand --sim-resolution 320x240" ;;
+    vit1_240_ground_hard) echo "--run runs/sim_hard --resolution 240 --controller ground --sim-resolution 320x240" ;;
+    vit1_240_ground_hard_distortion) echo "--run runs/sim_hard --resolution 240 --controller ground --distortion --sim-resolution 320x240" ;;
+    vit1_240_ground_hard_domainrand) echo "--run runs/sim_hard --resolution 240 --controller ground --domain-rand --sim-resolution 320x240" ;;
     vit1_240_ground_v010) echo "--run runs/sim --resolution 240 --controller ground --speed 0.1 --max-seconds 300 --sim-resolution 320x240" ;;
     *) return 1 ;;
   esac

@@ -111,23 +111,29 @@ def choose(model, resolution: int, rounds: int = 5, among=None) -> dict:
     return {"compute_dtype": dtype, "attention": attention, "winner": winner, "ms": ms, "cached": was_cached}
 
 
-def resolve(model, resolution: int | None, compute_dtype: str = "auto", attention: str = "auto") -> dict:
-    """A driving CLI's --compute-dtype and --attention as a pilot's arguments, plus what decided them:
-    {"compute_dtype": None | "bfloat16", "attention": "jax" | "ffi", "winner": a CANDIDATES name,
-     "chosen_by": "flags" | "measured" | "cached", "ms": {candidate: median ms} (empty when nothing was timed)}.
-    ValueError (one line) for an unknown value or a pair no candidate is (the kernel runs float32 only). An
+def pool(compute_dtype: str = "auto", attention: str = "auto") -> list[str]:
+    """The CANDIDATES names a driving CLI's --compute-dtype and --attention leave (a flag that names a value fixes
+    it); ValueError (one line) for an unknown value or a pair no candidate is (the kernel runs float32 only). An
     explicit --attention ffi stays a candidate where the kernel cannot build: the pilot then runs the JAX
     attention and attention_ffi.status() says so."""
     if compute_dtype not in DTYPE_FLAGS:
         raise ValueError(f"--compute-dtype must be one of {', '.join(DTYPE_FLAGS)}, got {compute_dtype!r}")
     if attention not in ATTENTION_FLAGS:
         raise ValueError(f"--attention must be one of {', '.join(ATTENTION_FLAGS)}, got {attention!r}")
-    pool = CANDIDATES if attention == "ffi" else candidates()
-    among = [name for name, (d, a) in pool.items()
+    names = [name for name, (d, a) in (CANDIDATES if attention == "ffi" else candidates()).items()
              if compute_dtype in ("auto", d or "float32") and attention in ("auto", a)]
-    if not among:
+    if not names:
         raise ValueError(f"--compute-dtype {compute_dtype} with --attention {attention}: the fused attention "
                          "kernel runs float32 only")
+    return names
+
+
+def resolve(model, resolution: int | None, compute_dtype: str = "auto", attention: str = "auto") -> dict:
+    """A driving CLI's --compute-dtype and --attention as a pilot's arguments, plus what decided them:
+    {"compute_dtype": None | "bfloat16", "attention": "jax" | "ffi", "winner": a CANDIDATES name,
+     "chosen_by": "flags" | "measured" | "cached", "ms": {candidate: median ms} (empty when nothing was timed)};
+    the fastest of `pool(compute_dtype, attention)`, timed only when more than one is left."""
+    among = pool(compute_dtype, attention)
     if len(among) == 1:
         d, a = CANDIDATES[among[0]]
         return {"compute_dtype": d, "attention": a, "winner": among[0], "chosen_by": "flags", "ms": {}}
