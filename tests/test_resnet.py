@@ -158,3 +158,14 @@ def test_random_dino_writes_a_resnet50_stand_in(tmp_path):
         resnet_names.resnet50_shapes()
     assert sd["bn1.num_batches_tracked"].dtype == torch.int64
     assert random_dino.main(["--arch", "resnet50", "--out", str(out), "--overwrite"]) == 0  # its own stand-in
+
+
+@pytest.mark.parametrize("h, w", [(120, 120), (7, 9), (8, 5), (1, 1)])
+def test_max_pool_is_reduce_window_exactly(h, w):
+    """The stem's MaxPool2d(3, 2, padding 1) as the maximum of 9 strided views: torch's -inf padding and output
+    size, for even and odd sides."""
+    x = jax.random.normal(jax.random.key(h * w), (2, h, w, 3))
+    want = jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), [(0, 0), (1, 1), (1, 1), (0, 0)])
+    got = resnet._max_pool_3x3_s2(x)
+    assert got.shape == want.shape == (2, (h - 1) // 2 + 1, (w - 1) // 2 + 1, 3)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))

@@ -202,9 +202,15 @@ class TransposedUpsample(nn.Module):
 
 
 def _max_pool_3x3_s2(x):
-    """MaxPool2d(3, stride 2, padding 1): torch pads with -inf."""
-    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
-                                 [(0, 0), (1, 1), (1, 1), (0, 0)])
+    """MaxPool2d(3, stride 2, padding 1): torch pads with -inf. The maximum of the window's 9 strided views
+    (exactly reduce_window's result, which XLA:CPU runs as a loop over each window: slower than one fusion of the views).
+    x (B, H, W, C) -> (B, (H - 1) // 2 + 1, (W - 1) // 2 + 1, C)."""
+    b, h, w, c = x.shape
+    oh, ow = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    views = [jax.lax.slice(padded, (0, i, j, 0), (b, i + 2 * oh - 1, j + 2 * ow - 1, c), (1, 2, 2, 1))
+             for i in range(3) for j in range(3)]
+    return functools.reduce(jnp.maximum, views)
 
 
 def _upsample_transposed_1x1_s2(x, kernel, bias, execution: Execution):
