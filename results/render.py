@@ -13,6 +13,7 @@ the README is left as written. Blocks and their sources:
     bench-notes  the same, results/bf16_agreement.json        python -m train.evaluate ... --compute-dtype bfloat16
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
+    sim-hard-preset  results/sim_hard_preset.json  python -m train.evaluate --run runs/sim_hard --data data/sim_hard ...
     ssl          results/ssl_vs_random.json  python -m train.pretrain.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
@@ -313,7 +314,16 @@ def runtimes(results: Path) -> str:
 
 def sim_preset(results: Path) -> str:
     """The closed-loop driver's recipe: training time and test scores of the --preset sim run."""
-    rec = load(results, "sim_preset.json")
+    return _preset_run(results, "sim_preset.json")
+
+
+def sim_hard_preset(results: Path) -> str:
+    """The same recipe on the hard cases' frames (make_dataset sim --poses hard --dress-objects)."""
+    return _preset_run(results, "sim_hard_preset.json")
+
+
+def _preset_run(results: Path, file: str) -> str:
+    rec = load(results, file)
     try:
         t, names, rows = rec["training"], rec["class_names"], rec["results"]
         parts = []
@@ -322,12 +332,11 @@ def sim_preset(results: Path) -> str:
             parts.append(f"at {res}: mIoU {row['miou']:.3f}, mAcc {row['macc']:.3f} (IoU {ious})")
         minutes = t["seconds"] / 60
     except (KeyError, TypeError, ValueError) as e:
-        raise ResultsError(f"results/sim_preset.json lacks {e} (write it with python -m train.evaluate --json)") \
-            from None
+        raise ResultsError(f"results/{file} lacks {e} (write it with python -m train.evaluate --json)") from None
     return (f"`--preset sim` trained `{rec['run']}` on `{rec['data']}` in {minutes:.0f} minutes on a "
             f"{describe(rec['machine'])} ({t['epochs']} epochs; median step {t['head_step_s'] * 1e3:.0f} ms head, "
             f"{t['finetune_step_s'] * 1e3:.0f} ms finetune). On its {rec['split']} split, " + "; ".join(parts)
-            + ". " + origin({"sim_preset.json": rec}))
+            + ". " + origin({file: rec}))
 
 
 # DataAugmentationDINO's colour settings; a run that changed them says which
@@ -438,7 +447,8 @@ def profile(results: Path) -> str:
     return "\n".join(lines + ["", origin({"profile_step.json": rec})])
 
 
-BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset, "bench": bench, "bench-notes": bench_notes,
+BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset,
+          "sim-hard-preset": sim_hard_preset, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
           "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe, "runtimes": runtimes}
 
