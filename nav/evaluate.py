@@ -57,7 +57,7 @@ import math
 import sys
 import tempfile
 
-from cli import results_json, run_record
+from cli import execution_flags, results_json, run_record
 from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
 from nav.closedloop import harness, incidents, layouts, trajectory_plot
@@ -65,7 +65,6 @@ from nav.closedloop import infractions as inf
 from sim.client import SimClient, SimError
 from vitjax import controller
 from vitjax.atomic_dir import atomic_directory, check_output
-from vitjax.fastest import ATTENTION_FLAGS, DTYPE_FLAGS
 from vitjax.resolution import resolution_error
 
 MODULE = "nav.evaluate"
@@ -142,12 +141,7 @@ def _parser() -> _Parser:
     p.add_argument("--scene", choices=sorted(harness.SCENES), default="lane")
     p.add_argument("--map", help="a map of sim/maps (default: the scene's training map; held out: "
                                  + ", ".join(f"{k} {v}" for k, v in harness.HELD_OUT.items()) + ")")
-    p.add_argument("--compute-dtype", choices=DTYPE_FLAGS, default="auto",
-                   help="--run: ViT matmuls in bfloat16 (f32 accumulation) or float32; auto (default): whichever "
-                        "runs fastest here, timed at first use and cached (vitjax/fastest.py)")
-    p.add_argument("--attention", choices=ATTENTION_FLAGS, default="auto",
-                   help="--run: jax, or ffi (the fused C++ kernel, float32 on the CPU); auto (default): timed "
-                        "with --compute-dtype")
+    execution_flags.add_arguments(p, "--run: ")
     p.add_argument("--laps", type=int, default=5, help="N // 2 outer laps, the rest inner (default 5)")
     p.add_argument("--outer", type=int, help="outer laps (overrides --laps)")
     p.add_argument("--inner", type=int, help="inner laps (overrides --laps)")

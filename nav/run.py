@@ -31,8 +31,8 @@ from pathlib import Path
 from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only when a robot is the source
 from nav.robot.onnx_policy import RUNTIMES
 from vitjax.controller import FORMS
-from vitjax.fastest import ATTENTION_FLAGS, DTYPE_FLAGS
 from vitjax.ground_control import GroundParams
+from cli import execution_flags
 
 
 def _video_only(path) -> str | None:
@@ -91,12 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument("--form", choices=FORMS, default="proportional",
                         help="controller: the authors' proportional (default) or integrating form, or ground "
                              "(vitjax/ground_control.py: lane model, speed law, passing)")
-    parser.add_argument("--compute-dtype", choices=DTYPE_FLAGS, default="auto",
-                        help="ViT matmuls: bfloat16 (f32 accumulation) or float32; auto (default): whichever runs "
-                             "fastest here, timed at first use and cached (vitjax/fastest.py)")
-    parser.add_argument("--attention", choices=ATTENTION_FLAGS, default="auto",
-                        help="jax, or ffi (the fused C++ kernel, float32 on the CPU); auto (default): timed with "
-                             "--compute-dtype")
+    execution_flags.add_arguments(parser)
     parser.add_argument("--rate", type=float, default=15.0, help="loop rate in Hz")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many driven frames")
     parser.add_argument("--record", type=Path, default=None, help="overlay video (.mp4) to write")
