@@ -15,5 +15,5 @@ def add_arguments(parser, scope: str = "") -> None:
                         help=f"{scope}ViT matmuls in bfloat16 (f32 accumulation) or float32; auto (default): "
                              "whichever runs fastest here, timed at first use and cached (vitjax/fastest.py)")
     parser.add_argument("--attention", choices=ATTENTION_FLAGS, default="auto",
-                        help=f"{scope}jax, or ffi (the fused C++ kernel, float32 on the CPU); auto (default): timed "
+                        help=f"{scope}jax, or ffi (the fused C++ kernel, on the CPU); auto (default): timed "
                              "with --compute-dtype")

@@ -125,7 +125,6 @@ def main(argv=None) -> int:
         if args.runtime == "jax":
             from vitjax import fastest
 
-            fastest.pool(args.compute_dtype, args.attention)  # a pair no candidate is: refused before anything opens
             model = vitjax.load(args.run)
         else:
             pilot = _onnx_pilot(args, ground)

@@ -62,6 +62,35 @@ def test_batched_and_large_scores_stay_finite():
     assert np.isfinite(ours).all() and np.abs(ours - dense64(q, k, v)).max() <= 1e-5 * np.abs(ours).max()
 
 
+def rounded(*xs):
+    return tuple(x.astype(jnp.bfloat16).astype(jnp.float32) for x in xs)
+
+
+@pytest.mark.parametrize("n", [7, 49, 901, 3601])
+def test_bf16_inputs_are_widened_exactly_and_summed_in_float32(n):
+    """dtype="bfloat16": the kernel's result is float64's on the bf16-rounded inputs within float32 rounding
+    (the scale, 1/8, is exact in bf16), and the JAX bf16 attention's within its bound (it also rounds the
+    probabilities to bf16 before they meet v)."""
+    q, k, v = qkv(n, seed=n, scale=2.0)
+    ours = np.asarray(jax.jit(attention.fused_attention, static_argnums=3)(q, k, v, "bfloat16"))
+    ref = dense64(*rounded(q, k, v))  # rounding q then scaling by 1/8 is scaling then rounding: a power of two
+    scale = np.abs(ref).max()
+    assert np.abs(ours - ref).max() <= 1e-5 * scale
+    jax_bf16 = np.asarray(attention.chunked_attention(q, k, v, chunk=256, dtype="bfloat16"))
+    assert np.abs(ours - jax_bf16).max() <= 2e-2 * scale
+
+
+def test_bf16_gradients_are_the_chunked_bf16_backward():
+    q, k, v = qkv(130, b=1, h=2, seed=2)
+    w = jnp.asarray(np.random.default_rng(9).standard_normal(q.shape), jnp.float32)
+    loss = lambda f: (lambda *a: jnp.sum(f(*a) * w))
+    ours = jax.grad(loss(lambda *a: attention.fused_attention(*a, "bfloat16")), argnums=(0, 1, 2))(q, k, v)
+    ref = jax.grad(loss(lambda *a: attention.chunked_attention(*a, chunk=256, dtype="bfloat16")),
+                   argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(ours, ref):
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 3e-2 * np.abs(np.asarray(b)).max()
+
+
 def test_gradients_equal_autodiff_of_the_dense_attention():
     q, k, v = qkv(130, b=1, h=2, seed=2)
     w = jnp.asarray(np.random.default_rng(9).standard_normal(q.shape), jnp.float32)
@@ -89,6 +118,11 @@ def test_a_vit_with_the_kernel_equals_the_jax_one():
     ffi = segmenter.log_probs(params, images, cfg, execution=execution.Execution(attention="ffi"))
     ref = segmenter.log_probs(params, images, cfg, execution=execution.Execution())
     assert np.abs(np.asarray(ffi) - np.asarray(ref)).max() <= 1e-4 * np.abs(np.asarray(ref)).max()
+    bf16 = execution.Execution(compute_dtype="bfloat16")  # bf16 matmuls: the kernel takes bf16 q, k, v
+    ffi16 = segmenter.log_probs(params, images, cfg, execution=bf16.replace(attention="ffi"))
+    ref16 = segmenter.log_probs(params, images, cfg, execution=bf16)
+    assert 0 < np.abs(np.asarray(ffi16) - np.asarray(ffi)).max()  # the bf16 pipeline, not the float32 one
+    assert np.abs(np.asarray(ffi16) - np.asarray(ref16)).max() <= 2e-2 * np.abs(np.asarray(ref16)).max()
 
 
 def test_without_the_thread_pool_it_is_the_same():

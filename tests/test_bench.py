@@ -59,7 +59,7 @@ def test_ffi_and_auto_rows_time_the_kernel_and_the_measured_choice_beside_jax(tm
     auto = row["vitjax-auto"]
     assert auto["images_per_s"] > 0 and auto["auto"]["chosen_by"] in ("measured", "cached")
     assert set(auto["auto"]["ms"]) == set(fastest.candidates()) and auto["auto"]["winner"] in auto["auto"]["ms"]
-    assert auto["attention"] == (ffi["attention"] if auto["auto"]["winner"] == "float32+ffi" else "jax")
+    assert auto["attention"] == (ffi["attention"] if fastest.CANDIDATES[auto["auto"]["winner"]][1] == "ffi" else "jax")
     assert "auto im/s" in proc.stdout
 
 

@@ -25,7 +25,7 @@ def tiny():
 def test_measures_once_then_reuses_the_answer(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("VITJAX_KERNEL_CACHE", str(tmp_path))
     first = fastest.choose(tiny, 64, rounds=2)
-    expected = {"float32", "bfloat16"} | ({"float32+ffi"} if attention_ffi.available() else set())
+    expected = {"float32", "bfloat16"} | ({"float32+ffi", "bfloat16+ffi"} if attention_ffi.available() else set())
     assert set(first["ms"]) == expected and not first["cached"]
     assert first["winner"] == min(first["ms"], key=first["ms"].get)
     assert (first["compute_dtype"], first["attention"]) == fastest.CANDIDATES[first["winner"]]
@@ -49,10 +49,8 @@ def test_flags_that_name_one_candidate_time_nothing(tiny, tmp_path, monkeypatch)
     monkeypatch.setattr(fastest, "measure", lambda *a, **k: pytest.fail("nothing to measure"))
     f32 = fastest.resolve(tiny, 64, "float32", "jax")
     assert (f32["compute_dtype"], f32["attention"], f32["chosen_by"], f32["ms"]) == (None, "jax", "flags", {})
-    bf16 = fastest.resolve(tiny, 64, "bfloat16", "auto")  # the kernel is float32 only: bf16 leaves one candidate
-    assert (bf16["compute_dtype"], bf16["attention"], bf16["winner"]) == ("bfloat16", "jax", "bfloat16")
-    ffi = fastest.resolve(tiny, 64, "auto", "ffi")  # named, it stays a candidate where the kernel cannot build
-    assert (ffi["compute_dtype"], ffi["attention"], ffi["winner"]) == (None, "ffi", "float32+ffi")
+    bf16 = fastest.resolve(tiny, 64, "bfloat16", "ffi")  # named, it stays a candidate where the kernel cannot build
+    assert (bf16["compute_dtype"], bf16["attention"], bf16["winner"]) == ("bfloat16", "ffi", "bfloat16+ffi")
     assert fastest.summary(f32) == "runs float32 (as the flags say)"
     assert not (tmp_path / "fastest.json").exists()
 
@@ -69,15 +67,14 @@ def test_auto_measures_among_what_the_fixed_flag_leaves(tiny, tmp_path, monkeypa
     assert fastest.summary(choice) == "runs float32+ffi, the fastest here (measured: float32+ffi 2.0 ms, float32 3.0 ms)"
     assert fastest.resolve(tiny, 64, "float32", "auto")["chosen_by"] == "cached" and len(seen) == 1
     fastest.resolve(tiny, 64, "auto", "auto")  # another pool, another entry
-    assert seen[-1] == ["bfloat16", "float32", "float32+ffi"]
+    assert seen[-1] == ["bfloat16", "bfloat16+ffi", "float32", "float32+ffi"]
 
 
 @pytest.mark.parametrize("flags, message", [
     (("float16", "auto"), "--compute-dtype must be one of auto, float32, bfloat16, got 'float16'"),
     (("auto", "flash"), "--attention must be one of auto, jax, ffi, got 'flash'"),
-    (("bfloat16", "ffi"), "--compute-dtype bfloat16 with --attention ffi: the fused attention kernel runs float32 only"),
 ])
-def test_a_pair_no_candidate_is_refused_in_one_line(tiny, flags, message):
+def test_an_unknown_value_is_refused_in_one_line(tiny, flags, message):
     with pytest.raises(ValueError) as e:
         fastest.resolve(tiny, 64, *flags)
     assert str(e.value) == message

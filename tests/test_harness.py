@@ -22,6 +22,7 @@ from nav.closedloop import harness as ev
 from nav.closedloop import trajectory_plot
 from nav.closedloop.hsv_baseline import HsvPolicy
 from sim import client as simclient
+from vitjax import fastest
 
 needs_sim = pytest.mark.skipif(not simclient.available(),
                                reason="simulator venv missing: run `bash sim/setup.sh`")
@@ -351,8 +352,8 @@ def test_cli_trained_model_drives_the_held_out_map(trained_run, tmp_path):
     assert data["map"] == "vitjax_heldout" and data["model"] == "vit-1"
     choice = data["execution_choice"]  # measured here (or read back from this machine's cache)
     assert choice["chosen_by"] in ("measured", "cached") and choice["winner"] == min(choice["ms"], key=choice["ms"].get)
-    assert (data["compute_dtype"], data["attention"]) == {"float32": ("float32", "jax"), "bfloat16": (
-        "bfloat16", "jax"), "float32+ffi": ("float32", "ffi")}[choice["winner"]]
+    dtype, attention = fastest.CANDIDATES[choice["winner"]]
+    assert (data["compute_dtype"], data["attention"]) == (dtype or "float32", attention)
     (run,) = data["runs"]
     # 20 s x 30 fps = 600 frames, the last command's hold (2 frames) may run one over; or a lap within them
     assert run["completed"] == 1 or (600 <= run["steps"] <= 601 and run["laps"][-1]["unfinished"])

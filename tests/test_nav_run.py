@@ -90,10 +90,3 @@ def test_missing_model(tmp_path, capsys):
     assert nav_run.main(["--run", str(tmp_path), "--source", "0"]) == 2
     assert "holds no trained model" in capsys.readouterr().err
 
-
-def test_a_dtype_the_kernel_cannot_run_is_refused_before_the_source_opens(model_dir, tmp_path, capsys):
-    code = nav_run.main(["--run", str(model_dir), "--source", str(tmp_path / "absent"), "--compute-dtype", "bfloat16",
-                         "--attention", "ffi"])
-    err = capsys.readouterr().err
-    assert code == 2 and err == ("nav.run: error: --compute-dtype bfloat16 with --attention ffi: the fused attention "
-                                 "kernel runs float32 only\n")

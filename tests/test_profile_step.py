@@ -64,7 +64,6 @@ def test_attention_matmuls_are_the_attention_without_softmax():
     (["--depths", "13"], "--depths: a ViT depth must be 1..12, got 13"),
     (["--reps", "0"], "--reps must be >= 1, got 0"),
     (["--rounds", "0"], "--rounds must be >= 1, got 0"),
-    (["--ffi", "--bf16"], "--ffi and --bf16: the fused attention kernel runs float32 only"),
     (["--json", "/nonexistent/dir/p.json"], "--json /nonexistent/dir/p.json: no such directory"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys):

@@ -133,35 +133,36 @@ def _chunked_bwd(chunk, precision, dtype, residuals, d_out):
 _chunked.defvjp(_chunked_fwd, _chunked_bwd)
 
 
-@jax.custom_vjp
-def _fused(qh, kh, vh):
-    return attention_ffi.forward(qh, kh, vh)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _fused(qh, kh, vh, dtype):
+    return attention_ffi.forward(qh, kh, vh, dtype)[0]
 
 
-def _fused_fwd(qh, kh, vh):
-    out, lse = attention_ffi.forward(qh, kh, vh)
+def _fused_fwd(qh, kh, vh, dtype):
+    out, lse = attention_ffi.forward(qh, kh, vh, dtype)
     return out, (qh, kh, vh, out, lse)
 
 
-def _fused_bwd(residuals, d_out):
-    return _chunked_bwd(FUSED_BACKWARD_CHUNK, None, None, residuals, d_out)
+def _fused_bwd(dtype, residuals, d_out):
+    return _chunked_bwd(FUSED_BACKWARD_CHUNK, None, dtype, residuals, d_out)
 
 
 _fused.defvjp(_fused_fwd, _fused_bwd)
 
 
-def fused_attention(q, k, v):
-    """The C++ kernel's attention (vitjax/kernels/attention_cpu.cc, float32, CPU), equal to `dense_attention` row
-    by row within float32 rounding; its gradient is the chunked path's flash backward. q, k, v: (B, N, H, Dh)."""
+def fused_attention(q, k, v, dtype=None):
+    """The C++ kernel's attention (vitjax/kernels/attention_cpu.cc, CPU), equal to `dense_attention` row by row
+    within float32 rounding; dtype="bfloat16": q, k and v rounded to bf16 first (the bf16 matmuls' inputs), then
+    every product and sum in float32. Its gradient is the chunked path's flash backward. q, k, v: (B, N, H, Dh)."""
     qh = _heads_first(q) * q.shape[-1] ** -0.5
-    return _heads_first(_fused(qh, _heads_first(k), _heads_first(v)))
+    return _heads_first(_fused(qh, _heads_first(k), _heads_first(v), dtype))
 
 
 def fused_applies(q, dtype) -> bool:
-    """Whether `fused_attention` can run this call: float32 inputs and matmuls, a head_dim the kernel takes, and
-    the kernel built here (otherwise the JAX attention runs)."""
-    return (dtype is None and q.dtype == jnp.float32 and q.shape[-1] % 16 == 0 and q.shape[-1] <= 128
-            and attention_ffi.available())
+    """Whether `fused_attention` can run this call: float32 inputs, float32 or bf16 matmuls, a head_dim the
+    kernel takes, and the kernel built here (otherwise the JAX attention runs)."""
+    return (dtype in matmul.COMPUTE_DTYPES and q.dtype == jnp.float32 and q.shape[-1] % 16 == 0
+            and q.shape[-1] <= 128 and attention_ffi.available())
 
 
 def chunked_attention(q, k, v, *, chunk: int, precision=None, dtype=None):
@@ -176,7 +177,7 @@ def multi_head_attention(q, k, v, *, return_probs: bool = False, chunk: int | No
     chunked (memory-efficient, with the fast gradient) unless probabilities are asked for or `chunk` is None; a
     sequence of at most `chunk` tokens is a single block. See `dense_attention` for shapes."""
     if impl == "ffi" and not return_probs and fused_applies(q, dtype):
-        return fused_attention(q, k, v), None
+        return fused_attention(q, k, v, dtype), None
     if chunk and not return_probs:
         return chunked_attention(q, k, v, chunk=chunk, precision=precision, dtype=dtype), None
     return dense_attention(q, k, v, return_probs=return_probs, precision=precision, dtype=dtype)

@@ -33,7 +33,7 @@ class Execution:
     # Matmul inputs in bfloat16 with float32 accumulation and outputs; None = float32.
     compute_dtype: str | None = None
     # "jax": the attention above; "ffi": the project's fused C++ kernel for XLA:CPU (vitjax/kernels/) where it
-    # builds and applies (float32, CPU), else the JAX attention (vitjax/kernels/attention_ffi.status() says which).
+    # builds and applies (float32 or bf16 matmuls, CPU), else the JAX attention (vitjax/kernels/attention_ffi.status() says which).
     attention: str = "jax"
 
     def __post_init__(self):

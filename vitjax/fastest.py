@@ -9,8 +9,8 @@
 `resolve` is what `nav.run` and `nav.evaluate` call for --compute-dtype / --attention: a flag that names a value
 fixes it, and `auto` measures among the candidates the fixed flags leave (none to measure when one is left).
 
-Each candidate (float32 with the JAX attention, bf16 matmuls, float32 with the fused C++ attention kernel where
-it builds) runs `nav.step` on a blank 480x640 camera frame: one call to compile, then `rounds` rounds of a
+Each candidate (float32 or bf16 matmuls, each with the JAX attention or, where it builds, the fused C++ attention
+kernel) runs `nav.step` on a blank 480x640 camera frame: one call to compile, then `rounds` rounds of a
 short burst, candidates interleaved round by round so that a change in the machine's load hits all of them;
 the fastest median wins. The answer is cached (`$VITJAX_KERNEL_CACHE`/fastest.json, default
 ~/.cache/vitjax/kernels) by the model's architecture, the resolution, the jax version, the kernel sources and
@@ -31,7 +31,8 @@ import numpy as np
 from vitjax import nav
 from vitjax.kernels import attention_ffi, build
 
-CANDIDATES = {"float32": (None, "jax"), "bfloat16": ("bfloat16", "jax"), "float32+ffi": (None, "ffi")}
+CANDIDATES = {"float32": (None, "jax"), "bfloat16": ("bfloat16", "jax"), "float32+ffi": (None, "ffi"),
+              "bfloat16+ffi": ("bfloat16", "ffi")}
 DTYPE_FLAGS = ("auto", "float32", "bfloat16")  # what a driving CLI's --compute-dtype takes
 ATTENTION_FLAGS = ("auto", "jax", "ffi")  # and its --attention
 FRAME_SHAPE = (480, 640, 3)
@@ -113,19 +114,14 @@ def choose(model, resolution: int, rounds: int = 5, among=None) -> dict:
 
 def pool(compute_dtype: str = "auto", attention: str = "auto") -> list[str]:
     """The CANDIDATES names a driving CLI's --compute-dtype and --attention leave (a flag that names a value fixes
-    it); ValueError (one line) for an unknown value or a pair no candidate is (the kernel runs float32 only). An
-    explicit --attention ffi stays a candidate where the kernel cannot build: the pilot then runs the JAX
+    it); ValueError (one line) for an unknown value. An explicit --attention ffi stays a candidate where the kernel cannot build: the pilot then runs the JAX
     attention and attention_ffi.status() says so."""
     if compute_dtype not in DTYPE_FLAGS:
         raise ValueError(f"--compute-dtype must be one of {', '.join(DTYPE_FLAGS)}, got {compute_dtype!r}")
     if attention not in ATTENTION_FLAGS:
         raise ValueError(f"--attention must be one of {', '.join(ATTENTION_FLAGS)}, got {attention!r}")
-    names = [name for name, (d, a) in (CANDIDATES if attention == "ffi" else candidates()).items()
-             if compute_dtype in ("auto", d or "float32") and attention in ("auto", a)]
-    if not names:
-        raise ValueError(f"--compute-dtype {compute_dtype} with --attention {attention}: the fused attention "
-                         "kernel runs float32 only")
-    return names
+    return [name for name, (d, a) in (CANDIDATES if attention == "ffi" else candidates()).items()
+            if compute_dtype in ("auto", d or "float32") and attention in ("auto", a)]
 
 
 def resolve(model, resolution: int | None, compute_dtype: str = "auto", attention: str = "auto") -> dict:

@@ -20,8 +20,8 @@ per-round medians, so the parts and the whole are measured in the same moments o
 Each part's time is multiplied by how often one frame runs it. "matmul" sums patch_embed, dense, head and
 attention_mm; its share of the whole step, and the matmuls' achieved GFLOP/s against a 2048x2048 matmul of the
 same dtype (f32, or bf16 inputs with f32 accumulation) timed in the same run, say how much of the step the
-matrix units could still save. --bf16 profiles the bf16 pipeline (Execution(compute_dtype="bfloat16")) instead; --ffi the float32 pipeline with
-the fused C++ attention kernel (Execution(attention="ffi")), whose one call does both matmuls and the softmax: its
+matrix units could still save. --bf16 profiles the bf16 pipeline (Execution(compute_dtype="bfloat16")) instead; --ffi the pipeline with the
+fused C++ attention kernel (Execution(attention="ffi")), whose one call does both matmuls and the softmax: its
 whole time is then attention_mm, and softmax is 0. Every row also gives the attention whole ("attention": its
 implementation, time, share of the step, GFLOP/s over its two matmuls' 4 N^2 384 FLOPs a block) beside the
 dense matmuls' GFLOP/s and the square matmul's, the rates the issue's 70% target compares.
@@ -193,7 +193,7 @@ def main(argv=None) -> int:
     p.add_argument("--depths", type=int, nargs="+", default=[1, 3])
     p.add_argument("--resolutions", type=int, nargs="+", default=[240, 480])
     p.add_argument("--bf16", action="store_true", help="profile the bf16 pipeline instead of float32")
-    p.add_argument("--ffi", action="store_true", help="profile float32 with the fused C++ attention kernel")
+    p.add_argument("--ffi", action="store_true", help="profile with the fused C++ attention kernel")
     p.add_argument("--attention-chunk", type=int, default=execution_lib.DEFAULT.attention_chunk,
                    help=f"query rows per attention block (default {execution_lib.DEFAULT.attention_chunk})")
     p.add_argument("--reps", type=int, default=3, help="calls per piece per round (their median)")
@@ -204,7 +204,6 @@ def main(argv=None) -> int:
     errors += [f"--depths: a ViT depth must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
     errors += [f"--{n.replace('_', '-')} must be >= 1, got {getattr(args, n)}" for n in ("reps", "rounds", "attention_chunk")
                if getattr(args, n) < 1]
-    errors += ["--ffi and --bf16: the fused attention kernel runs float32 only"] if args.ffi and args.bf16 else []
     errors = [e for e in errors if e]
     if not errors and args.json:
         try:

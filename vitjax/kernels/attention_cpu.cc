@@ -1,9 +1,10 @@
-// Fused multi-head softmax attention for XLA:CPU, registered with jax.ffi (vitjax/ffi_attention.py builds and
+// Fused multi-head softmax attention for XLA:CPU, registered with jax.ffi (vitjax/kernels/attention_ffi.py builds and
 // loads it). Flash-style forward: per (batch, head) the keys are transposed once, then each block of query rows
 // runs over the keys in blocks with an online softmax, so nothing N x N is ever in memory.
 //
-//   inputs  q (..., N, D) already scaled by 1/sqrt(D), k (..., N, D), v (..., N, D): float32, leading axes
-//           (batch, heads, and any vmap adds) flattened into one
+//   inputs  q (..., N, D) already scaled by 1/sqrt(D), k (..., N, D), v (..., N, D): float32, or bfloat16
+//           (VitjaxAttentionBF16: widened to float32 once per head, every product and sum in float32), leading
+//           axes (batch, heads, and any vmap adds) flattened into one
 //   outputs out (..., N, D) float32, lse (..., N) float32 (each row's log-sum-exp, for the JAX backward)
 //
 // Vectorised with GCC vector extensions (8 floats; -march=native picks AVX2/FMA or AVX-512 encodings), D a
@@ -58,6 +59,14 @@ inline v8 exp_neg(v8 x) {
   v8 scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
+}
+
+// bfloat16 is the top half of a float32: widening is exact.
+inline float widen(uint16_t h) {
+  const uint32_t bits = static_cast<uint32_t>(h) << 16;
+  float f;
+  std::memcpy(&f, &bits, sizeof f);
+  return f;
 }
 
 inline float hmax(v8 x) {
@@ -189,18 +198,26 @@ struct Round {
 
 struct Work {
   const float *q, *k, *v;
+  const uint16_t *q16 = nullptr, *k16 = nullptr, *v16 = nullptr;  // bfloat16 inputs, widened in round 0
   float *out, *lse;
   int64_t bh, n, d_model, n_pad, blocks_per_head;
   std::vector<float> kt;  // (bh, d_model, n_pad): each head's keys transposed, zero-padded to 16 keys
+  std::vector<float> q32, v32;  // bfloat16 inputs: q and v widened, (bh, n, d_model)
   Round rounds[2];        // 0: one item per head (transpose its keys); 1: one per (head, query block)
   std::mutex mu;
   std::condition_variable finished;
 
   void transpose(int64_t h) {
-    const float* kh = k + h * n * d_model;
     float* th = kt.data() + h * d_model * n_pad;
+    const int64_t at = h * n * d_model;
+    if (k16 == nullptr) {
+      for (int64_t j = 0; j < n; ++j)
+        for (int64_t d = 0; d < d_model; ++d) th[d * n_pad + j] = k[at + j * d_model + d];
+      return;
+    }
     for (int64_t j = 0; j < n; ++j)
-      for (int64_t d = 0; d < d_model; ++d) th[d * n_pad + j] = kh[j * d_model + d];
+      for (int64_t d = 0; d < d_model; ++d) th[d * n_pad + j] = widen(k16[at + j * d_model + d]);
+    for (int64_t i = at; i < at + n * d_model; ++i) q32[i] = widen(q16[i]), v32[i] = widen(v16[i]);
   }
 
   void attend(int64_t item) {
@@ -229,8 +246,9 @@ struct Work {
   }
 };
 
-ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k,
-                          ffi::Buffer<ffi::F32> v, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> lse) {
+template <ffi::DataType T>
+ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<T> q, ffi::Buffer<T> k, ffi::Buffer<T> v,
+                          ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> lse) {
   auto dims = q.dimensions();  // (..., N, D): every leading axis is a batch of heads (vmap adds more)
   if (dims.size() < 3) return ffi::Error::InvalidArgument("attention: q must be (..., H, N, D)");
   const int64_t d_model = dims[dims.size() - 1], n = dims[dims.size() - 2];
@@ -239,7 +257,13 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Bu
   if (d_model % 16 != 0 || d_model > kMaxHeadDim)
     return ffi::Error::InvalidArgument("attention: head_dim must be a multiple of 16, at most 128");
   auto work = std::make_shared<Work>();
-  work->q = q.typed_data(), work->k = k.typed_data(), work->v = v.typed_data();
+  if constexpr (T == ffi::DataType::F32) {
+    work->q = q.typed_data(), work->k = k.typed_data(), work->v = v.typed_data();
+  } else {
+    work->q16 = q.typed_data(), work->k16 = k.typed_data(), work->v16 = v.typed_data();
+    work->q32.resize(bh * n * d_model), work->v32.resize(bh * n * d_model);
+    work->q = work->q32.data(), work->k = nullptr, work->v = work->v32.data();
+  }
   work->out = out->typed_data(), work->lse = lse->typed_data();
   work->bh = bh, work->n = n, work->d_model = d_model;
   work->n_pad = (work->n + 15) / 16 * 16;
@@ -259,11 +283,20 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Bu
 
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(VitjaxAttentionF32, attention_impl,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VitjaxAttentionF32, attention_impl<ffi::DataType::F32>,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VitjaxAttentionBF16, attention_impl<ffi::DataType::BF16>,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::BF16>>()
+                                  .Arg<ffi::Buffer<ffi::BF16>>()
+                                  .Arg<ffi::Buffer<ffi::BF16>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());

@@ -3,6 +3,7 @@
     from vitjax.kernels import attention_ffi
     if attention_ffi.available():               # built for this CPU and registered with jax.ffi
         out, lse = attention_ffi.forward(qh, kh, vh)   # (..., N, D) float32, q already scaled; lse (..., N)
+        out, lse = attention_ffi.forward(qh, kh, vh, "bfloat16")   # inputs rounded to bf16, float32 inside
 
 Forward only: vitjax/attention.py pairs it with the JAX flash-attention backward through custom_vjp.
 """
@@ -16,7 +17,8 @@ import jax.numpy as jnp
 from vitjax.kernels import build
 
 KERNEL = "attention_cpu"
-TARGET = "vitjax_attention_f32"
+TARGETS = {None: ("vitjax_attention_f32", "VitjaxAttentionF32"),  # compute dtype -> (FFI target, C symbol)
+           "bfloat16": ("vitjax_attention_bf16", "VitjaxAttentionBF16")}
 
 
 @functools.lru_cache(maxsize=None)
@@ -27,7 +29,8 @@ def available() -> bool:
     lib = build.load(KERNEL)
     if lib is None:
         return False
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.VitjaxAttentionF32), platform="cpu")
+    for target, symbol in TARGETS.values():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return True
 
 
@@ -38,10 +41,12 @@ def status() -> str:
     return build.status(KERNEL)
 
 
-def forward(qh, kh, vh):
-    """softmax(q k^T) v and each row's log-sum-exp; q, k, v (..., N, D) float32, q scaled, D a multiple of 16."""
+def forward(qh, kh, vh, dtype: str | None = None):
+    """softmax(q k^T) v and each row's log-sum-exp, float32; q, k, v (..., N, D), q scaled, D a multiple of 16;
+    dtype None: the inputs as float32, "bfloat16": rounded to bf16 (the kernel widens them exactly)."""
     if not available():
         raise RuntimeError(status())
     shapes = (jax.ShapeDtypeStruct(qh.shape, jnp.float32), jax.ShapeDtypeStruct(qh.shape[:-1], jnp.float32))
-    call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
-    return call(qh.astype(jnp.float32), kh.astype(jnp.float32), vh.astype(jnp.float32))
+    call = jax.ffi.ffi_call(TARGETS[dtype][0], shapes, vmap_method="broadcast_all")
+    as_input = jnp.float32 if dtype is None else jnp.bfloat16
+    return call(qh.astype(as_input), kh.astype(as_input), vh.astype(as_input))
