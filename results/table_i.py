@@ -58,11 +58,13 @@ def bench(results: Path) -> str:
              f"at {', '.join(map(str, trained))}) on the bundled test split. " + origin(
                  {name: quality[key] for key, name in QUALITY_FILES.items()}), "",
              "| model | input | output | patches | params (backbone+head) | vitjax f32 im/s | vitjax bf16 im/s | "
+             "vitjax f32 + attention kernel im/s | `auto` picks (im/s) | "
              "PyTorch im/s | ratio f32 | ratio bf16 | peak RSS vitjax / PyTorch | f32 share of matmul | test mIoU / "
              "mAcc (CPU preset) | paper CPU / GPU im/s, mIoU (i7 16 threads / RTX 3060, DINO weights) |",
-             "|" + "---|" * 14]
+             "|" + "---|" * 16]
     for row in rows:
         j, b, t = row["vitjax"], row.get("vitjax-bf16", {}), row.get("torch", {})
+        ffi, auto = row.get("vitjax-ffi", {}), row.get("vitjax-auto", {})
 
         def ratio(fw):
             if "ratio" not in fw:
@@ -80,7 +82,9 @@ def bench(results: Path) -> str:
                   if p else "-")
         lines.append(" | ".join([
             f"| {row['model']}", str(row["resolution"]), f"{row['output']}x{row['output']}", f"{row['patches']:,}",
-            f"{j['params']:,}", rate(j["images_per_s"]), rate(b["images_per_s"]) if b else "-", torch_ips,
+            f"{j['params']:,}", rate(j["images_per_s"]), rate(b["images_per_s"]) if b else "-",
+            rate(ffi["images_per_s"]) if "images_per_s" in ffi else "-",
+            f"{auto['auto']['winner']} ({rate(auto['images_per_s'])})" if "images_per_s" in auto else "-", torch_ips,
             ratio(j), ratio(b), rss, f"{j['share_of_matmul']:.0%}", _quality_cell(quality, row), theirs]) + " |")
     peers, peer_rows = _bench_rows(results, (PEER_FILE,))
     return "\n".join(lines + peer_table(peer_rows, peers[PEER_FILE]))

@@ -78,3 +78,14 @@ def test_an_unknown_value_is_refused_in_one_line(tiny, flags, message):
     with pytest.raises(ValueError) as e:
         fastest.resolve(tiny, 64, *flags)
     assert str(e.value) == message
+
+
+def test_a_cnn_has_no_kernel_candidate(monkeypatch):
+    """The attention kernel has nothing to do in a ResNet cut: auto times only the matmul dtypes there."""
+    from vitjax import resnet
+
+    monkeypatch.setattr(attention_ffi, "available", lambda: True)
+    cfg = segmenter.SegmenterConfig(resnet.ResNetConfig("cnn24"), heads.HeadConfig("linear", 7, dim=512))
+    cnn = segmenter.Segmenter({}, cfg, tuple(range(7)), 64, {})
+    assert set(fastest.candidates(cnn)) == {"float32", "bfloat16"}
+    assert fastest.pool("auto", "auto", cnn) == ["float32", "bfloat16"]

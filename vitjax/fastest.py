@@ -28,7 +28,7 @@ import time
 import jax
 import numpy as np
 
-from vitjax import nav
+from vitjax import backbones, nav
 from vitjax.kernels import attention_ffi, build
 
 CANDIDATES = {"float32": (None, "jax"), "bfloat16": ("bfloat16", "jax"), "float32+ffi": (None, "ffi"),
@@ -68,9 +68,11 @@ def _write_cache(key: str, entry: dict) -> None:
     os.replace(tmp, path)
 
 
-def candidates() -> dict:
-    """The candidates this machine can run: the kernel only where it builds (and the backend is the CPU)."""
-    return {k: v for k, v in CANDIDATES.items() if v[1] != "ffi" or attention_ffi.available()}
+def candidates(model=None) -> dict:
+    """The candidates this machine can run for `model`: the kernel only where it builds (and the backend is the
+    CPU), and only for a model with attention (a ViT; for a CNN the kernel would change nothing)."""
+    kernel = attention_ffi.available() and (model is None or backbones.is_vit(model.config.backbone))
+    return {k: v for k, v in CANDIDATES.items() if v[1] != "ffi" or kernel}
 
 
 def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2, among=None) -> dict:
@@ -99,7 +101,7 @@ def measure(model, resolution: int, rounds: int = 5, burst_s: float = 0.2, among
 def choose(model, resolution: int, rounds: int = 5, among=None) -> dict:
     """The fastest candidate (of `among`, default all) for `model` at `resolution` on this machine (measured once,
     then cached)."""
-    among = sorted(candidates() if among is None else among)
+    among = sorted(candidates(model) if among is None else among)
     key = _key(model, resolution, among)
     cached = _read_cache().get(key)
     if isinstance(cached, dict) and cached.get("winner") in among:
@@ -112,15 +114,15 @@ def choose(model, resolution: int, rounds: int = 5, among=None) -> dict:
     return {"compute_dtype": dtype, "attention": attention, "winner": winner, "ms": ms, "cached": was_cached}
 
 
-def pool(compute_dtype: str = "auto", attention: str = "auto") -> list[str]:
-    """The CANDIDATES names a driving CLI's --compute-dtype and --attention leave (a flag that names a value fixes
-    it); ValueError (one line) for an unknown value. An explicit --attention ffi stays a candidate where the kernel cannot build: the pilot then runs the JAX
-    attention and attention_ffi.status() says so."""
+def pool(compute_dtype: str = "auto", attention: str = "auto", model=None) -> list[str]:
+    """The CANDIDATES names a driving CLI's --compute-dtype and --attention leave for `model` (a flag that names a
+    value fixes it); ValueError (one line) for an unknown value. An explicit --attention ffi stays a candidate
+    where the kernel cannot build: the pilot then runs the JAX attention and attention_ffi.status() says so."""
     if compute_dtype not in DTYPE_FLAGS:
         raise ValueError(f"--compute-dtype must be one of {', '.join(DTYPE_FLAGS)}, got {compute_dtype!r}")
     if attention not in ATTENTION_FLAGS:
         raise ValueError(f"--attention must be one of {', '.join(ATTENTION_FLAGS)}, got {attention!r}")
-    return [name for name, (d, a) in (CANDIDATES if attention == "ffi" else candidates()).items()
+    return [name for name, (d, a) in (CANDIDATES if attention == "ffi" else candidates(model)).items()
             if compute_dtype in ("auto", d or "float32") and attention in ("auto", a)]
 
 
@@ -129,7 +131,7 @@ def resolve(model, resolution: int | None, compute_dtype: str = "auto", attentio
     {"compute_dtype": None | "bfloat16", "attention": "jax" | "ffi", "winner": a CANDIDATES name,
      "chosen_by": "flags" | "measured" | "cached", "ms": {candidate: median ms} (empty when nothing was timed)};
     the fastest of `pool(compute_dtype, attention)`, timed only when more than one is left."""
-    among = pool(compute_dtype, attention)
+    among = pool(compute_dtype, attention, model)
     if len(among) == 1:
         d, a = CANDIDATES[among[0]]
         return {"compute_dtype": d, "attention": a, "winner": among[0], "chosen_by": "flags", "ms": {}}

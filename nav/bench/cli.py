@@ -4,7 +4,7 @@
     python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
     python -m nav.bench --peers --bf16 --reps 7 --resolutions 240 480 --json results/bench.json  # + deployment peers
-    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 5 --resolutions 240 480 --json results/table_i.json
+    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --ffi --auto --reps 5 --resolutions 240 480 --json results/table_i.json
     python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 2 --resolutions 960 --json results/table_i_960.json
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
@@ -120,7 +120,8 @@ def main(argv=None) -> int:
 
 def measure(model, r: int, args) -> dict:
     """One Table I row: vitjax (and bf16) paired with eager PyTorch, then, with --peers, with the peers."""
-    frameworks = ["vitjax"] + [fw for fw, on in (("vitjax-bf16", args.bf16), ("vitjax-ffi", args.ffi),
+    vit = bench_models.is_vit(model)  # the attention kernel has nothing to do in a CNN
+    frameworks = ["vitjax"] + [fw for fw, on in (("vitjax-bf16", args.bf16), ("vitjax-ffi", args.ffi and vit),
                                                   ("vitjax-auto", args.auto)) if on]
     torch_runs = not args.no_torch and (r < 960 or args.torch_960 or not bench_models.is_vit(model))
     frameworks += ["torch"] if torch_runs else []
