@@ -14,6 +14,7 @@ the README is left as written. Blocks and their sources:
     train-steps  results/train_steps.json    python -m train.bench_steps ... --json results/train_steps.json
     sim-preset   results/sim_preset.json     python -m train.evaluate --run runs/sim --data data/sim_3000 ... --json
     sim-hard-preset  results/sim_hard_preset.json  python -m train.evaluate --run runs/sim_hard --data data/sim_hard ...
+    heldout-perception  results/quality/heldout_hard_*.json  python -m train.evaluate --run RUN --data data/sim_heldout_hard_eval ...
     ssl          results/ssl_vs_random.json  python -m train.pretrain.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
@@ -323,6 +324,26 @@ def sim_hard_preset(results: Path) -> str:
     return _preset_run(results, "sim_hard_preset.json")
 
 
+HELD_OUT_PERCEPTION = ("quality/heldout_hard_sim.json", "quality/heldout_hard_sim_hard.json")
+
+
+def heldout_perception(results: Path) -> str:
+    """Both drivers' class maps scored on frames of the held-out obstacle map (never trained on) in the hard poses."""
+    recs = {name: load(results, name) for name in HELD_OUT_PERCEPTION}
+    lines = ["| run | frames | mIoU | mAcc | " + " | ".join(
+        f"IoU {n}" for n in recs[HELD_OUT_PERCEPTION[0]]["class_names"] if n != "hand") + " |"]
+    lines.append("|---|---|---|---|" + "---|" * (len(lines[0].split("|")) - 6))
+    for rec in recs.values():
+        row = rec["results"][str(rec["train_resolution"])]
+        ious = [f"{v:.2f}" for n, v in zip(rec["class_names"], row["iou_per_class"]) if n != "hand"]
+        lines.append(f"| `{rec['run']}` | {row['patches'] // 900} | {row['miou']:.3f} | "
+                     f"{row['macc']:.3f} | " + " | ".join(ious) + " |")
+    first = recs[HELD_OUT_PERCEPTION[0]]
+    return "\n".join([f"Scored at 240 on `{first['data']}` ({first['split']} split; `make_dataset sim --maps "
+                      "vitjax_heldout_obstacles --poses hard`, the commands above), on a "
+                      f"{describe(first['machine'])}:", ""] + lines + ["", origin(recs)])
+
+
 def _preset_run(results: Path, file: str) -> str:
     rec = load(results, file)
     try:
@@ -461,7 +482,7 @@ def profile(results: Path) -> str:
 
 
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset,
-          "sim-hard-preset": sim_hard_preset, "bench": bench, "bench-notes": bench_notes,
+          "sim-hard-preset": sim_hard_preset, "heldout-perception": heldout_perception, "bench": bench, "bench-notes": bench_notes,
           "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
           "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe, "runtimes": runtimes}
 
