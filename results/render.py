@@ -127,7 +127,8 @@ def _driver(name: str, rec: dict) -> tuple[tuple, str]:
         + (", randomised light and textures" if rec.get("domain_rand") else "")
     if model.startswith("vit-"):
         dtype = rec.get("compute_dtype") or "float32"
-        label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}, `{rec.get('source', '?')}`"
+        kernel = " + attention kernel" if rec.get("attention") == "ffi" else ""  # --attention ffi (or auto's pick)
+        label = f"ViT-{model[4:]} {'bf16' if dtype == 'bfloat16' else 'f32'}{kernel}, `{rec.get('source', '?')}`"
         label += "" if form == "proportional" else f", {form} controller{rounds}"
         rank = DRIVER_ORDER.index("vit-")
         return (rank, int(model[4:]), res or 0, dtype, rec.get("source") or "", form, rounds, speed or 0, at), \
