@@ -456,9 +456,12 @@ def profile(results: Path) -> str:
     """Where one nav.step's time goes (nav.bench.profile_step): each part's share, the matmuls' share and rate;
     with profile_step_ffi.json also the rows of the fused attention kernel, and every row's attention rate beside
     the dense matmuls'."""
-    files = {name: load(results, name) for name in PROFILE_FILES if name == PROFILE_FILES[0] or (results / name).exists()}
+    files, rows = {}, []
+    for name in PROFILE_FILES:
+        if name == PROFILE_FILES[0] or (results / name).exists():
+            files[name] = load(results, name)
+            rows += list(files[name]["rows"])  # a bad file fails while it is the one being read
     rec = files[PROFILE_FILES[0]]
-    rows = [r for f in files.values() for r in f["rows"]]
     dtypes = sorted({r["compute_dtype"] for r in rows})
     lines = [f"One `nav.step` ({', '.join(dtypes)}, attention blocks of {rows[0]['attention_chunk']} queries) timed "
              f"whole and in parts (`nav.bench.profile_step`, {rec['rounds']} rounds of {rec['reps']} calls of every part and "
