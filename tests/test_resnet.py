@@ -99,6 +99,22 @@ def test_batchnorm_training_mode_is_torchs():
     np.testing.assert_allclose(np.asarray(updated["batch_stats"]["var"]), bn.running_var.numpy(), atol=1e-5)
 
 
+@pytest.mark.parametrize("stride, hw", [(1, (6, 7)), (2, (7, 8)), (2, (6, 6))])
+def test_pointwise_convolution_is_the_convolution(stride, hw):
+    """A 1x1 convolution runs as one matmul over the strided pixels: bit-identical to conv_general_dilated in
+    float32 (odd sizes included), and within bf16's rounding for bf16 inputs."""
+    x = jax.random.normal(jax.random.key(0), (2, *hw, 24))
+    kernel = jax.random.normal(jax.random.key(1), (1, 1, 24, 40))
+    want = jax.lax.conv_general_dilated(x, kernel, (stride, stride), [(0, 0)] * 2,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    got = resnet.pointwise_conv(x, kernel, stride, vit.Execution())
+    assert got.shape == want.shape == (2, -(-hw[0] // stride), -(-hw[1] // stride), 40)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    bf16 = resnet.pointwise_conv(x, kernel, stride, vit.Execution(compute_dtype="bfloat16"))
+    assert bf16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(bf16), np.asarray(want), atol=0.05 * float(jnp.abs(want).max()))
+
+
 def _refused(capsys, args, out, fragment):
     assert dino_to_flax.main([str(a) for a in args]) == 2
     err = capsys.readouterr().err

@@ -90,18 +90,37 @@ class Conv(nn.Module):
     def __call__(self, x):
         k = self.kernel_size
         kernel = self.param("kernel", _torch_conv_init, (k, k, x.shape[-1], self.features))
-        ex = self.execution
-        lhs, rhs = (x, kernel) if ex.compute_dtype is None else (x.astype(ex.compute_dtype),
-                                                                 kernel.astype(ex.compute_dtype))
-        y = jax.lax.conv_general_dilated(
-            lhs, rhs, (self.stride, self.stride), [(self.padding, self.padding)] * 2,
-            dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=ex.precision,
-            preferred_element_type=jnp.float32)
+        y = conv2d(x, kernel, self.stride, self.padding, self.execution)
         if self.use_bias:
             bound = (k * k * x.shape[-1]) ** -0.5
             y = y + self.param("bias", lambda key, s: jax.random.uniform(key, s, jnp.float32, -bound, bound),
                                (self.features,))
         return y
+
+
+def conv2d(x, kernel, stride: int, padding: int, execution: Execution = DEFAULT):
+    """What every `Conv` computes: x (B, H, W, Cin) NHWC, kernel (k, k, Cin, Cout) HWIO, torch's symmetric
+    padding -> (B, H', W', Cout) float32, in the execution's precision and compute dtype."""
+    if kernel.shape[0] == kernel.shape[1] == 1 and padding == 0:
+        return pointwise_conv(x, kernel, stride, execution)
+    ex = execution
+    lhs, rhs = (x, kernel) if ex.compute_dtype is None else (x.astype(ex.compute_dtype), kernel.astype(ex.compute_dtype))
+    return jax.lax.conv_general_dilated(lhs, rhs, (stride, stride), [(padding, padding)] * 2,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=ex.precision,
+                                        preferred_element_type=jnp.float32)
+
+
+def pointwise_conv(x, kernel, stride: int, execution: Execution = DEFAULT):
+    """A 1x1 convolution as one matmul over the (strided) pixels: the same products and sums as
+    conv_general_dilated (bit-identical in float32, tests/test_resnet.py), but XLA:CPU runs a convolution through
+    its generic spatial-convolution kernel and a dot through its matmul, which is faster for the cuts' 1x1s
+    (`python -m nav.bench.profile_cnn` times both). x (B, H, W, Cin), kernel (1, 1, Cin, Cout) ->
+    (B, ceil(H / stride), ceil(W / stride), Cout) float32."""
+    if stride != 1:
+        x = x[:, ::stride, ::stride, :]
+    y = matmul.einsum("bhwi,io->bhwo", x, kernel[0, 0], precision=execution.precision,
+                      dtype=execution.compute_dtype)
+    return y.astype(jnp.float32)
 
 
 class BatchNorm(nn.Module):
