@@ -19,6 +19,7 @@ the README is left as written. Blocks and their sources:
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
                  (+ results/profile_step_ffi.json: the same with --ffi, where it exists)
+    profile-cnn  results/profile_cnn.json    python -m nav.bench.profile_cnn ... --json results/profile_cnn.json
     multiprocess results/multiprocess.json   python -m train.bench_processes --json results/multiprocess.json
     pretrain-recipe  results/pretrain_recipe.json  python -m train.bench_recipe --preset dino-vits8 --json ...
     runtimes     results/runtimes.json       python -m nav.bench.runtimes ... --json results/runtimes.json
@@ -39,6 +40,7 @@ from pathlib import Path
 from results import formats
 from results.formats import ResultsError, describe, load, origin, paper_number, rate, sci, span  # noqa: F401
 from nav.closedloop import aido_metrics
+from results.profiles import profile, profile_cnn
 from results.table_i import bench, bench_notes
 
 RESULTS = Path(__file__).resolve().parent
@@ -444,50 +446,9 @@ def bf16_training(results: Path) -> str:
     return "\n".join(lines)
 
 
-PROFILE_PARTS = (("patch_embed", "patch embedding"), ("dense", "qkv, proj, fc1, fc2"), ("head", "head"),
-                 ("attention_mm", "attention matmuls"), ("softmax", "softmax"), ("layernorm", "LayerNorm"),
-                 ("gelu", "GELU"), ("rest", "rest"))
-
-
-PROFILE_FILES = ("profile_step.json", "profile_step_ffi.json")  # the JAX attention; the kernel's (optional)
-
-
-def profile(results: Path) -> str:
-    """Where one nav.step's time goes (nav.bench.profile_step): each part's share, the matmuls' share and rate;
-    with profile_step_ffi.json also the rows of the fused attention kernel, and every row's attention rate beside
-    the dense matmuls'."""
-    files, rows = {}, []
-    for name in PROFILE_FILES:
-        if name == PROFILE_FILES[0] or (results / name).exists():
-            files[name] = load(results, name)
-            rows += list(files[name]["rows"])  # a bad file fails while it is the one being read
-    rec = files[PROFILE_FILES[0]]
-    dtypes = sorted({r["compute_dtype"] for r in rows})
-    lines = [f"One `nav.step` ({', '.join(dtypes)}, attention blocks of {rows[0]['attention_chunk']} queries) timed "
-             f"whole and in parts (`nav.bench.profile_step`, {rec['rounds']} rounds of {rec['reps']} calls of every part and "
-             f"of the whole; medians) on a "
-             f"{describe(rec['machine'])}; each part's share of the whole step (the kernel's rows: its one call does "
-             "the attention matmuls and the softmax, all under attention matmuls):", "",
-             "| model | input | attention | step ms | " + " | ".join(name for _, name in PROFILE_PARTS)
-             + " | all matmuls | matmul GFLOP/s | attention GFLOP/s | dense GFLOP/s | 2048x2048 matmul GFLOP/s | "
-               "parts / step |",
-             "|---|---|---|---|" + "---|" * (len(PROFILE_PARTS) + 6)]
-    for r in sorted(rows, key=lambda r: (r["depth"], r["resolution"], r.get("attention", {}).get("impl", "jax"))):
-        label = f"ViT {r['depth']} block" + ("s" if r["depth"] > 1 else "")
-        att = r.get("attention", {})
-        impl = {"jax": "JAX", "ffi": "kernel"}[att.get("impl", "jax")]
-        rate_of = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731  (records before the attention rate)
-        lines.append(f"| {label} | {r['resolution']} | {impl} | {r['step_s'] * 1e3:.0f} | "
-                     + " | ".join(f"{r['shares'][key]:.0%}" for key, _ in PROFILE_PARTS)
-                     + f" | {r['matmul_share']:.0%} | {r['matmul_gflops']:.0f} | {rate_of(att.get('gflops'))} | "
-                     f"{rate_of(r.get('dense_gflops'))} | {r['square_matmul_gflops']:.0f} | "
-                     f"{r['parts_sum_s'] / r['step_s']:.0%} |")
-    return "\n".join(lines + ["", origin(files)])
-
-
 BLOCKS = {"parity": parity, "closed-loop": closed_loop, "closed-loop-layouts": closed_loop_layouts, "sim-preset": sim_preset,
           "sim-hard-preset": sim_hard_preset, "heldout-perception": heldout_perception, "bench": bench, "bench-notes": bench_notes,
-          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile,
+          "train-steps": train_steps, "ssl": ssl, "bf16-training": bf16_training, "profile": profile, "profile-cnn": profile_cnn,
           "multiprocess": multiprocess, "pretrain-recipe": pretrain_recipe, "runtimes": runtimes}
 
 

@@ -98,7 +98,8 @@ F32_PEERS = ("torch", "torch-compile", "onnxruntime", "openvino-f32")
 
 def peer_table(rows, record: dict | None = None) -> list[str]:
     """Table I beside the deployment peers (rows measured with --peers): images/s of every pipeline, vitjax f32
-    against the fastest f32 peer and vitjax bf16 against OpenVINO's default precision (paired ratios, min-max)."""
+    (and f32 with the attention kernel, rows measured with --ffi) against the fastest f32 peer and vitjax bf16
+    against OpenVINO's default precision (paired ratios, min-max)."""
     rows = [r for r in rows if all("images_per_s" in r.get(p, {}) for p, _ in PEER_COLUMNS)]
     if not rows:
         return []
@@ -110,24 +111,35 @@ def peer_table(rows, record: dict | None = None) -> list[str]:
              f"{versions['torch-compile']['torch']} `torch.compile`, ONNX Runtime {versions['onnxruntime']['onnxruntime']} "
              f"and OpenVINO {versions['openvino']['openvino'].split('-')[0]} (its default precision here: "
              f"{', '.join(precision)}) on an ONNX export of the reference model, inside the same per-frame pipeline. "
-             "Ratios > 1: vitjax faster, paired by round (min-max; the peers in rounds of their own beside vitjax). "
+             "Ratios > 1: vitjax faster, paired by round (min-max; the peers in rounds of their own beside vitjax, "
+             "whose images/s here are from those rounds; PyTorch eager's from Table I's). The fastest f32 peer is the "
+             "one with the smallest paired ratio. "
              + where, "",
-             "| model | input | vitjax f32 | vitjax bf16 | PyTorch eager | " + " | ".join(n for _, n in PEER_COLUMNS)
-             + " | f32 vs fastest f32 peer | bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 12]
+             "| model | input | vitjax f32 | vitjax f32 + attention kernel | vitjax bf16 | PyTorch eager | "
+             + " | ".join(n for _, n in PEER_COLUMNS) + " | f32 vs fastest f32 peer | f32 + kernel vs fastest f32 peer | "
+             "bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 14]
     for row in rows:
-        j, b = row["vitjax"], row.get("vitjax-bf16", {})
-        best = min(F32_PEERS, key=lambda p: row[p]["median_s"])
+        j, b, k = row["vitjax"], row.get("vitjax-bf16", {}), row.get("vitjax-ffi", {})
+
+        def ips(fw):  # a vitjax pipeline's rate in the rounds it shared with the peers
+            return rate(fw.get("peer_rounds", fw)["images_per_s"]) if "images_per_s" in fw else "-"
 
         def vs(fw, other):
             r = fw.get("ratios", {}).get(other)
             return f"{r['median']:.2f} ({r['range'][0]:.2f}-{r['range'][1]:.2f})" if r else "-"
 
+        def vs_fastest(fw):  # the f32 peer with the smallest paired ratio: the one that does best against fw
+            paired = [p for p in F32_PEERS if p in fw.get("ratios", {})]
+            if not paired:
+                return "-"
+            best = min(paired, key=lambda p: fw["ratios"][p]["median"])
+            return f"{vs(fw, best)} ({dict(PEER_COLUMNS).get(best, 'PyTorch eager')})"
+
         share = f"{b['share_of_bf16_matmul']:.0%}" if "share_of_bf16_matmul" in b else "-"
         lines.append(" | ".join([
-            f"| {row['model']}", str(row["resolution"]), rate(j["images_per_s"]),
-            rate(b["images_per_s"]) if b else "-", rate(row["torch"]["images_per_s"]),
-            *(rate(row[p]["images_per_s"]) for p, _ in PEER_COLUMNS),
-            f"{vs(j, best)} ({dict(PEER_COLUMNS).get(best, 'PyTorch eager')})", vs(b, "openvino"), share]) + " |")
+            f"| {row['model']}", str(row["resolution"]), ips(j), ips(k), ips(b),
+            rate(row["torch"]["images_per_s"]), *(rate(row[p]["images_per_s"]) for p, _ in PEER_COLUMNS),
+            vs_fastest(j), vs_fastest(k), vs(b, "openvino"), share]) + " |")
     return lines
 
 

@@ -1,5 +1,5 @@
 """`auto` by measurement (vitjax/fastest.py): a measured winner among the candidates this machine runs, cached
-per machine and model, re-measured when the CPU differs, a broken cache ignored.
+per machine, model and code, re-measured when the CPU or the code differs, a broken cache ignored.
 
 Run from the repo root:  .venv/bin/python -m pytest -q tests/test_fastest.py
 """
@@ -33,7 +33,9 @@ def test_measures_once_then_reuses_the_answer(tiny, tmp_path, monkeypatch):
     assert again["cached"] and again["winner"] == first["winner"] and again["ms"] == first["ms"]
     monkeypatch.setattr(build, "cpu_flags", lambda: "another cpu")
     assert not fastest.choose(tiny, 64, rounds=1)["cached"]  # another machine measures again
-    assert len(json.loads((tmp_path / "fastest.json").read_text())) == 2
+    monkeypatch.setattr(fastest, "code_digest", lambda: "another vitjax")
+    assert not fastest.choose(tiny, 64, rounds=1)["cached"]  # so does changed code
+    assert len(json.loads((tmp_path / "fastest.json").read_text())) == 3
 
 
 def test_a_broken_cache_is_measured_over(tiny, tmp_path, monkeypatch):

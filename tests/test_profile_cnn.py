@@ -1,5 +1,5 @@
 """nav/bench/profile_cnn.py: the cut's convolutions read off the module (exact counts by kind), their FLOPs, a tiny
-timed run with its JSON, and refusals."""
+timed run with its JSON and the README block rendered from it (results/profiles.py), and refusals."""
 
 import json
 
@@ -7,6 +7,7 @@ import pytest
 
 from cli import run_record
 from nav.bench import profile_cnn
+from results import profiles
 
 
 def _kinds(convs):
@@ -31,9 +32,9 @@ def test_convolutions_of_the_cuts_by_kind():
 
 
 def test_timed_run_and_json(tmp_path, capsys):
-    argv = ["--cnns", "cnn24", "--resolutions", "32", "--reps", "1", "--rounds", "2", "--json", str(tmp_path / "c.json")]
+    argv = ["--cnns", "cnn24", "--resolutions", "32", "--reps", "1", "--rounds", "2", "--json", str(tmp_path / "profile_cnn.json")]
     assert profile_cnn.main(argv) == 0
-    rec = json.loads((tmp_path / "c.json").read_text())
+    rec = json.loads((tmp_path / "profile_cnn.json").read_text())
     assert rec["command"] == "python -m nav.bench.profile_cnn " + " ".join(argv)
     assert all(k in rec for k in run_record.RECORD_KEYS)
     (row,) = rec["rows"]
@@ -47,6 +48,13 @@ def test_timed_run_and_json(tmp_path, capsys):
     assert g["xla_conv_gflops"] == pytest.approx(g["gflop"] / (g["xla_conv_ms"] / 1e3))
     assert row["backbone_ratio"] == pytest.approx(row["backbone_ms"]["torch"] / row["backbone_ms"]["vitjax"])
     assert "backbone: vitjax" in capsys.readouterr().out
+    table = profiles.profile_cnn(tmp_path)  # the README's block, rendered from this file
+    b, rest = row["backbone_ms"], row["rest_ms"]
+    assert (f"| cnn24 | 32 | 1x1 | 15 | {g['gflop']:.2f} | {g['vitjax_ms']:.1f} | {g['xla_conv_ms']:.1f} | "
+            f"{g['torch_ms']:.1f} | {g['vitjax_gflops']:.0f} | {g['xla_conv_gflops']:.0f} | {g['torch_gflops']:.0f} |") in table
+    assert (f"| cnn24 | 32 | {b['vitjax']:.1f} ({rest['vitjax']:.1f}) | {b['torch']:.1f} ({rest['torch']:.1f}) | "
+            f"{row['backbone_ratio']:.2f} |") in table
+    assert "`results/profile_cnn.json` (commit" in table
 
 
 @pytest.mark.parametrize("argv, message", [

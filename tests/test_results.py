@@ -41,7 +41,7 @@ def _copy_results(tmp_path):
 def test_check_fails_on_an_edited_result_and_render_repairs_the_readme(tmp_path):
     copy = _copy_results(tmp_path)
     bench = json.loads((copy / "bench.json").read_text())
-    bench["rows"][0]["vitjax"]["images_per_s"] = 99.4
+    bench["rows"][0]["vitjax"]["peer_rounds"]["images_per_s"] = 99.4  # the peer table shows the peer rounds
     (copy / "bench.json").write_text(json.dumps(bench))
     readme = tmp_path / "README.md"
     shutil.copy(ROOT / "README.md", readme)
@@ -187,16 +187,23 @@ def test_peer_table_compares_with_the_fastest_f32_peer_and_openvinos_default():
     ratios = {p: {"median": t / 0.02, "range": [t / 0.021, t / 0.019]}
               for p, t in (("torch", 0.05), ("torch-compile", 0.03), ("onnxruntime", 0.025), ("openvino-f32", 0.04),
                            ("openvino", 0.01))}
-    row = {"model": "ViT 1 block", "resolution": 240, "vitjax": fw(0.02, ratios=ratios),
+    row = {"model": "ViT 1 block", "resolution": 240, "vitjax": fw(0.02, ratios=ratios, peer_rounds={"images_per_s": 40.0}),
            "vitjax-bf16": fw(0.0125, ratios={"openvino": {"median": 0.8, "range": [0.7, 0.9]}},
                              share_of_bf16_matmul=0.31),
+           "vitjax-ffi": fw(0.016, ratios={"onnxruntime": {"median": 1.5, "range": [1.4, 1.6]}}),
            "torch": fw(0.05), "torch-compile": fw(0.03, torch="2.13.0+cpu"), "onnxruntime": fw(0.025, onnxruntime="1.32.0"),
            "openvino-f32": fw(0.04), "openvino": fw(0.01, openvino="2026.4.1-1-x", openvino_precision="bf16")}
     lines = table_i.peer_table([row, {"model": "ViT 3 blocks", "resolution": 240, "vitjax": fw(0.1)}])
     assert len(lines) == 6  # blank, sentence, blank, header, rule, one row (the row without peers is left out)
     assert "ONNX Runtime 1.32.0" in lines[1] and "OpenVINO 2026.4.1 (its default precision here: bf16)" in lines[1]
-    assert lines[5] == ("| ViT 1 block | 240 | 50.0 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "
-                        "(ONNX Runtime) | 0.80 (0.70-0.90) | 31% |")
+    assert lines[3].count("|") == lines[4].count("|") == 15
+    # vitjax f32's rate from the peer rounds (40.0), the others' own; the fastest f32 peer by paired ratio
+    assert lines[5] == ("| ViT 1 block | 240 | 40.0 | 62.5 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "
+                        "(ONNX Runtime) | 1.50 (1.40-1.60) (ONNX Runtime) | 0.80 (0.70-0.90) | 31% |")
+    ratios["torch"] = {"median": 1.1, "range": [1.0, 1.2]}  # eager PyTorch does best against vitjax in its rounds
+    assert "| 1.10 (1.00-1.20) (PyTorch eager) |" in table_i.peer_table([row])[5]
+    del row["vitjax-ffi"]  # a file measured without --ffi: the kernel's cells are empty
+    assert table_i.peer_table([row])[5].startswith("| ViT 1 block | 240 | 40.0 | - | 80.0 |")
 
 
 @pytest.mark.parametrize("name, text, says", [

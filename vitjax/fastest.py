@@ -13,8 +13,9 @@ Each candidate (float32 or bf16 matmuls, each with the JAX attention or, where i
 kernel) runs `nav.step` on a blank 480x640 camera frame: one call to compile, then `rounds` rounds of a
 short burst, candidates interleaved round by round so that a change in the machine's load hits all of them;
 the fastest median wins. The answer is cached (`$VITJAX_KERNEL_CACHE`/fastest.json, default
-~/.cache/vitjax/kernels) by the model's architecture, the resolution, the jax version, the kernel sources and
-the CPU's flags: a later run on the same machine reuses it; another machine measures again. Off the CPU the
+~/.cache/vitjax/kernels) by the model's architecture, the resolution, the jax version, vitjax's sources (the
+Python and the kernel's C++) and the CPU's flags: a later run on the same machine and code reuses it; another
+machine, or a changed vitjax, measures again. Off the CPU the
 kernel is not a candidate.
 """
 from __future__ import annotations
@@ -24,6 +25,7 @@ import json
 import os
 import tempfile
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -38,10 +40,21 @@ ATTENTION_FLAGS = ("auto", "jax", "ffi")  # and its --attention
 FRAME_SHAPE = (480, 640, 3)
 
 
+PACKAGE = Path(__file__).resolve().parent
+
+
+def code_digest() -> str:
+    """A hash of the code every candidate runs (vitjax's Python sources and the kernel's C++): a changed lowering
+    (a new vitjax) measures again rather than trusting another version's timings."""
+    h = hashlib.sha256()
+    for path in sorted([*PACKAGE.rglob("*.py"), build.HERE / f"{attention_ffi.KERNEL}.cc"]):
+        h.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _key(model, resolution: int, among) -> str:
-    source = (build.HERE / f"{attention_ffi.KERNEL}.cc").read_bytes()
     parts = [repr(model.config), str(resolution), jax.__version__, jax.default_backend(), build.cpu_flags(),
-             hashlib.sha256(source).hexdigest()[:16], ",".join(sorted(among))]
+             code_digest(), ",".join(sorted(among))]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
 
 
