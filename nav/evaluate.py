@@ -57,8 +57,8 @@ import math
 import sys
 import tempfile
 
+from cli.one_line_parser import OneLineParser
 from cli import execution_flags, results_json, run_record
-from cli.exit_codes import EXIT_REFUSED
 from cli.output_path import check_writable
 from nav.closedloop import harness, incidents, layouts, trajectory_plot
 from nav.closedloop import infractions as inf
@@ -68,12 +68,6 @@ from vitjax.atomic_dir import atomic_directory, check_output
 from vitjax.resolution import resolution_error
 
 MODULE = "nav.evaluate"
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
-        print(f"evaluate: error: {message}", file=sys.stderr)
-        sys.exit(EXIT_REFUSED)
-
 
 def _size(text: str):
     try:
@@ -125,7 +119,7 @@ def main(argv=None) -> int:
 
 
 def _parser() -> _Parser:
-    p = _Parser(prog="python -m nav.evaluate", description=__doc__.split("\n")[0])
+    p = OneLineParser("evaluate", prog="python -m nav.evaluate", description=__doc__.split("\n")[0])
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", help="train.run directory with the model to drive (vitjax.load)")
     who.add_argument("--baseline", choices=["hsv", "dt-core", "dt-core-agent", "privileged", "labels"],

@@ -22,7 +22,6 @@ exit code 1 and one line saying so.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -32,6 +31,7 @@ from nav.robot import duckiebot_flags  # light: the link (and the SDK) load only
 from nav.robot.onnx_policy import RUNTIMES
 from vitjax.controller import FORMS
 from vitjax.ground_control import GroundParams
+from cli.one_line_parser import OneLineParser
 from cli import execution_flags
 
 
@@ -72,14 +72,8 @@ def _onnx_pilot(args, ground):
                        ground=ground)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
-        print(f"nav.run: error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def main(argv=None) -> int:
-    parser = _Parser(prog="python -m nav.run", description=__doc__.split("\n")[0])
+    parser = OneLineParser("nav.run", prog="python -m nav.run", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True, type=Path,
                         help="training run directory (or its model/); with an ONNX --runtime, the .onnx file")
     parser.add_argument("--runtime", choices=("jax",) + RUNTIMES, default="jax",

@@ -39,6 +39,7 @@ from nav.bench import models as bench_models
 from nav.bench.models import model_flops
 from nav.bench.peers import PEERS
 from nav.bench.pipelines import VITJAX, measure_row, serve
+from cli.one_line_parser import OneLineParser
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 from vitjax import resnet
@@ -57,14 +58,8 @@ COLUMNS = (("vitjax im/s", 11, "vitjax", "images_per_s", ".2f"), ("torch im/s", 
            ("matmul", 6, "vitjax", "matmul_gflops", ".1f"), ("share", 5, "vitjax", "share_of_matmul", ".0%"))
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
-        print(f"bench: error: {message}", file=sys.stderr)
-        sys.exit(EXIT_REFUSED)
-
-
 def parse_args(argv):
-    parser = _Parser(prog="python -m nav.bench", description=__doc__.split("\n")[0])
+    parser = OneLineParser("bench", prog="python -m nav.bench", description=__doc__.split("\n")[0])
     parser.add_argument("--depths", type=int, nargs="*", default=[1, 3], help="ViT rows (none: --depths alone)")
     parser.add_argument("--cnns", nargs="*", choices=resnet.ARCHS, default=[],
                         help="also the paper's CNN rows: the DINO ResNet-50 cuts (cnn24, cnn32)")

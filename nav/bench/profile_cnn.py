@@ -21,7 +21,6 @@ Cout per output pixel. --json writes the run record (cli/run_record.py) and the 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import sys
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.one_line_parser import OneLineParser
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 from vitjax import resnet
@@ -166,14 +166,8 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
-        print(f"profile_cnn: error: {message}", file=sys.stderr)
-        sys.exit(EXIT_REFUSED)
-
-
 def main(argv=None) -> int:
-    p = _Parser(prog="python -m " + MODULE, description=__doc__.split("\n")[0])
+    p = OneLineParser("profile_cnn", prog="python -m " + MODULE, description=__doc__.split("\n")[0])
     p.add_argument("--cnns", nargs="+", default=list(resnet.ARCHS), help=f"cuts, of {resnet.ARCHS}")
     p.add_argument("--resolutions", type=int, nargs="+", default=[240, 480])
     p.add_argument("--reps", type=int, default=3, help="calls per piece per round (their median)")

@@ -30,7 +30,6 @@ dense matmuls' GFLOP/s and the square matmul's, the rates the issue's 70% target
 
 from __future__ import annotations
 
-import argparse
 import functools
 import sys
 import time
@@ -40,6 +39,7 @@ import numpy as np
 
 from nav.bench import models as bench_models
 from nav.bench import pipelines
+from cli.one_line_parser import OneLineParser
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
 from vitjax import attention, execution as execution_lib, matmul, vit
@@ -182,14 +182,8 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
-        print(f"profile_step: error: {message}", file=sys.stderr)
-        sys.exit(EXIT_REFUSED)
-
-
 def main(argv=None) -> int:
-    p = _Parser(prog="python -m " + MODULE, description=__doc__.split("\n")[0])
+    p = OneLineParser("profile_step", prog="python -m " + MODULE, description=__doc__.split("\n")[0])
     p.add_argument("--depths", type=int, nargs="+", default=[1, 3])
     p.add_argument("--resolutions", type=int, nargs="+", default=[240, 480])
     p.add_argument("--bf16", action="store_true", help="profile the bf16 pipeline instead of float32")
