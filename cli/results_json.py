@@ -42,6 +42,15 @@ def check_json(path, module: str, inputs) -> Path:
     return check_output(path, overwrite=True, owner=result_owner(module), inputs=inputs, flag="--json")
 
 
+def json_error(path, module: str, inputs=()) -> str | None:
+    """check_json's refusal as one line, or None when --json may be written (a CLI's list of input errors)."""
+    try:
+        check_json(path, module, inputs)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
 def write_json(path, report: dict, module: str, argv, inputs=(), indent: int = 2) -> dict:
     """run_record.write's JSON, through a temporary sibling renamed over `path` (a reader never sees half);
     returns what was written."""

@@ -85,11 +85,8 @@ def first_error(args) -> str | None:
         errors += [resolution_error(r, "--resolutions (with cnn32)", 16) for r in args.resolutions]
     errors += [f"--depths must be 1..12, got {d}" for d in args.depths if not 1 <= d <= 12]
     errors += [f"--reps must be >= 1, got {args.reps}"] if args.reps < 1 else []
-    if args.json:
-        try:
-            results_json.check_json(args.json, "nav.bench", ())  # before minutes of timing, not after
-        except ValueError as e:
-            errors.append(str(e))
+    if args.json:  # before minutes of timing, not after
+        errors.append(results_json.json_error(args.json, "nav.bench"))
     return next((e for e in errors if e), None)
 
 

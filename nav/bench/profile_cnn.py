@@ -181,10 +181,7 @@ def main(argv=None) -> int:
     errors += [f"--{n} must be >= 1, got {getattr(args, n)}" for n in ("reps", "rounds") if getattr(args, n) < 1]
     errors = [e for e in errors if e]
     if not errors and args.json:
-        try:
-            results_json.check_json(args.json, MODULE, ())
-        except ValueError as e:
-            errors.append(str(e))
+        errors = [e for e in [results_json.json_error(args.json, MODULE)] if e]
     if errors:
         print(f"profile_cnn: error: {errors[0]}", file=sys.stderr)
         return EXIT_REFUSED
