@@ -24,7 +24,9 @@ G = 30  # a 240 input's class map
 ASPECT = 4 / 3
 GROUND = controller.ControllerConfig(task="obstacles", form="ground")
 P = GROUND.ground
-ROUND2 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=False, pass_near=0.0))  # commit 84cf0bc
+ROUND2 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept=False, pass_near=0.0, pass_stopped=False,
+                                                                turn_stopped=0.0))  # commit 84cf0bc
+ROUND3 = dataclasses.replace(GROUND, ground=dataclasses.replace(P, pass_stopped=False, turn_stopped=0.0))  # 737c61d
 _steer = jax.jit(controller.steer, static_argnums=(2, 3))
 
 
@@ -124,8 +126,25 @@ def test_slower_in_a_tight_curve():
 
 
 def test_stops_before_a_blocked_lane_and_does_not_spin():
-    _, out = drive(lane_map(obstacles=[(0.2, 0.0), (0.25, 0.265)]))
+    _, out = drive(lane_map(obstacles=[(0.2, 0.0), (0.25, 0.265)]), config=ROUND3)
     assert float(out["v"]) == 0.0 and float(out["omega"]) == 0.0
+
+
+def test_a_stopped_robot_turns_in_place_towards_its_lane_with_turn_stopped_when_there_is_room():
+    """Both lanes blocked 0.2 m ahead, the robot 5 cm right of its lane's centre: it stops; the third round stands
+    still, the fourth turns in place left (towards the lane law's curvature) at turn_stopped, unless an object
+    is nearer its axle than turn_clearance (the turning body would touch it)."""
+    turning = dataclasses.replace(ROUND3, ground=dataclasses.replace(ROUND3.ground, turn_stopped=1.5))
+    blocked = lane_map(0.1825, -0.0825, obstacles=[(0.2, 0.05), (0.25, 0.315)])
+    _, still = drive(blocked, config=ROUND3)
+    _, turns = drive(blocked, config=turning)
+    assert float(still["v"]) == 0.0 and float(still["omega"]) == 0.0
+    assert float(turns["v"]) == 0.0 and float(turns["omega"]) == 1.5
+    _, near = drive(lane_map(0.1825, -0.0825, obstacles=[(0.14, 0.05), (0.25, 0.315)]), config=turning)
+    assert float(near["v"]) == 0.0 and float(near["omega"]) == 0.0
+    right = lane_map(0.0825, -0.1825, obstacles=[(0.2, -0.1), (0.2, 0.0), (0.25, 0.215)])  # 5 cm left of the centre
+    _, turns_right = drive(right, config=turning)
+    assert float(turns_right["v"]) == 0.0 and float(turns_right["omega"]) == -1.5
 
 
 def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
@@ -163,8 +182,8 @@ def test_a_robot_standing_before_an_object_at_an_angle_passes_only_with_pass_sto
     cm = np.zeros((G, G), np.int32)
     cm[np.isfinite(x) & (np.abs(y - (0.1325 + 0.6 * x)) < 0.02)] = CLASS_ID["yellow-lane"]
     cm[np.isfinite(x) & (np.abs(y - (-0.1325 + 0.6 * x)) < 0.025)] = CLASS_ID["white-lane"]
-    waiting = dataclasses.replace(GROUND, ground=dataclasses.replace(P, pass_near=0.0))
-    stopping = dataclasses.replace(GROUND, ground=dataclasses.replace(P, pass_near=0.0, pass_stopped=True))
+    waiting = dataclasses.replace(GROUND, ground=dataclasses.replace(ROUND3.ground, pass_near=0.0))
+    stopping = dataclasses.replace(GROUND, ground=dataclasses.replace(ROUND3.ground, pass_near=0.0, pass_stopped=True))
     phi = controller.initial_state(waiting)
     for _ in range(10):  # the lane model finds the lines; the robot stands (the frame does not move)
         phi, _ = _steer(cm, phi.at[4].set(0.0).at[5].set(0.0), waiting, ASPECT)

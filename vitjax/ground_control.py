@@ -39,7 +39,10 @@ the robot has no notion of which lane it is in. Here, per frame (all shapes stat
    clearance is d below: with the lane's nearest object when the lane law's arc is free, alone on a dodge.
 6. Speed law: v = v_max * clip((d - stop) / (slow - stop), 0, 1) / (1 + curve_slow |curvature|) for the nearest
    object d in the lane being driven or on the arc, and the path curvature steered: it slows for what is near,
-   stops for what cannot be passed (and does not turn while stopped), and slows in tight curves.
+   stops for what cannot be passed, and slows in tight curves. Stopped, it turns in place towards the lane law's
+   curvature (`turn_stopped`) when no obstacle point is within `turn_clearance` of the axle: a robot that stopped
+   facing the road's edge, its object out of view and remembered only, turns until it sees the object again,
+   and `pass_stopped` (step 4) then starts the pass.
 7. Steering, law "tracking" (the default; nav/closedloop/privileged.py's law on the true pose, Kanayama et al.):
    yaw rate = u (kappa + k_y e + k_h sin(heading error)) with e the target lane centre's offset at the axle
    (clipped to `max_offset`, so a lane change runs at a bounded angle), kappa the model's curvature `preview`
@@ -114,9 +117,12 @@ class GroundParams:
     swept_horizon: float = 0.6  # m: how far along an arc objects count
     swept_max_curvature: float = 8.0  # 1/m: the candidates span +-this ...
     swept_candidates: int = 33  # ... in this many curvatures
-    # A candidate for a fourth round, off (not tuned): a robot stopped before what stands in its lane starts the
-    # pass wherever it is, curve or not, once the other lane is free (third round's held-out "stuck" majors).
-    pass_stopped: bool = False
+    # Round four (the third round's held-out "stuck" majors: a robot stopped for ever before an object in a curve,
+    # or facing the road's edge after a dodge with the object out of view, remembered only), frozen 2026-12-24
+    # before its held-out rows were driven; pass_stopped=False, turn_stopped=0.0 drive exactly as the third round.
+    pass_stopped: bool = True  # a robot stopped before what stands in its lane starts the pass, curve or not
+    turn_stopped: float = 1.5  # omega: a stopped robot turns in place this fast towards the lane law's curvature,
+    turn_clearance: float = 0.15  # m: ... unless an obstacle point (seen or remembered) is this near its axle
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -277,10 +283,16 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         memory = obstacle_memory.nearest(memory, jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), obstacles)
     else:
         wanted, clear, memory = curvature, jnp.float32(p.swept_horizon), obstacle_memory.empty()
+        px, py, hit = jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), (road | signs).ravel()
     # slower where the path bends hard (tight curves, recoveries): a held command turns the robot less far off
     v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0) / (1.0 + p.curve_slow * jnp.abs(curvature))
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
-    omega = jnp.where(v > 0, omega, 0.0)  # stopped: do not spin in place
+    # stopped: stand still, or (turn_stopped) turn in place towards the lane, which brings a remembered object
+    # back into view (where pass_stopped can act on it) or the robot back along its lane, if nothing is so near
+    # that the turning body would touch it
+    room = jnp.min(jnp.where(hit, jnp.hypot(px, py), 1e3)) > p.turn_clearance
+    turn = jnp.where(room, jnp.sign(wanted) * min(p.turn_stopped, omega_max), 0.0)
+    omega = jnp.where(v > 0, omega, turn)
 
     lines = (yellow | white).reshape(gh, gw).astype(jnp.float32)
     left = lines * (cy.reshape(gh, gw) > 0)
