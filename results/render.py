@@ -102,8 +102,10 @@ BASELINE_NAMES = {"dt-core": "dt-core lane follower", "dt-core-agent": "dt-core 
 
 
 def ground_round(params: dict) -> int:
-    """The round of the ground controller's parameters a record holds: 3 with the swept arc on, 2 with the
-    curve slow-down (commit 84cf0bc), else 1 (df930f5)."""
+    """The round of the ground controller's parameters a record holds: 4 turning in place when stopped (cf0c948),
+    3 with the swept arc on (737c61d), 2 with the curve slow-down (84cf0bc), else 1 (df930f5)."""
+    if params.get("turn_stopped"):
+        return 4
     return 3 if params.get("swept") else 2 if "curve_slow" in params else 1
 
 

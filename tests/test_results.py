@@ -229,10 +229,12 @@ def test_render_check_refuses_a_results_file_of_the_wrong_shape_in_one_line(tmp_
 
 
 def test_the_ground_rows_name_the_round_of_their_frozen_parameters():
-    """Round 3 turned the swept arc on, round 2 added the curve slow-down, round 1 had neither (GroundParams)."""
+    """Round 4 turns in place when stopped, round 3 turned the swept arc on, round 2 added the curve slow-down,
+    round 1 had neither (GroundParams)."""
     from vitjax.ground_control import GroundParams
 
-    third = dataclasses.asdict(GroundParams())
-    second = dataclasses.asdict(GroundParams(swept=False, pass_near=0.0))
+    fourth = dataclasses.asdict(GroundParams())
+    third = dataclasses.asdict(GroundParams(pass_stopped=False, turn_stopped=0.0))
+    second = dataclasses.asdict(GroundParams(swept=False, pass_near=0.0, pass_stopped=False, turn_stopped=0.0))
     first = {k: v for k, v in second.items() if k != "curve_slow"}
-    assert [render.ground_round(p) for p in (third, second, first)] == [3, 2, 1]
+    assert [render.ground_round(p) for p in (fourth, third, second, first)] == [4, 3, 2, 1]
