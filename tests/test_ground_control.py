@@ -147,6 +147,20 @@ def test_a_stopped_robot_turns_in_place_towards_its_lane_with_turn_stopped_when_
     assert float(turns_right["v"]) == 0.0 and float(turns_right["omega"]) == -1.5
 
 
+def test_fifth_round_candidates_stop_a_creeping_robot_and_let_it_turn_beside_what_is_ahead():
+    """v_min: a speed-law v below it is 0 (off, the fourth round creeps on); turn_clearance_ahead: a point 0.13 m
+    ahead leaves room for the front corners' 0.09 m circle, while the same point behind does not."""
+    creep = lane_map(obstacles=[(0.225, 0.0), (0.25, 0.265)])  # just beyond the speed law's zero
+    _, creeps = drive(creep, config=ROUND3)
+    assert 0.0 < float(creeps["v"]) < 0.02
+    fifth = dataclasses.replace(GROUND, ground=dataclasses.replace(P, v_min=0.02, turn_clearance_ahead=0.11))
+    _, stops = drive(creep, config=fifth)
+    assert float(stops["v"]) == 0.0
+    near = lane_map(0.1825, -0.0825, obstacles=[(0.14, 0.05), (0.25, 0.315)])  # the turn test's near case
+    _, turns = drive(near, config=fifth)
+    assert float(turns["v"]) == 0.0 and float(turns["omega"]) == P.turn_stopped
+
+
 def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():
     """Our lane blocked 0.27 m ahead and the other lane 0.65 m ahead (no pass): the lane law alone drives
     straight on, slowing; the swept arc turns onto the nearest free arc, left (a right one would cross the white

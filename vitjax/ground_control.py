@@ -123,6 +123,12 @@ class GroundParams:
     pass_stopped: bool = True  # a robot stopped before what stands in its lane starts the pass, curve or not
     turn_stopped: float = 1.5  # omega: a stopped robot turns in place this fast towards the lane law's curvature,
     turn_clearance: float = 0.15  # m: ... unless an obstacle point (seen or remembered) is this near its axle
+    # Candidates for a fifth round, off (not tuned; round four's held-out stucks): the speed law creeps towards
+    # its zero for ever (v 0.00x, never "stopped", so neither pass_stopped nor the turn acts), and an object
+    # whose bottom edge is below the view is within turn_clearance although the body's front corners, 0.09 m
+    # from the axle, sweep a smaller circle than its rear ones (0.13 m: the harness's DB18 body, nav/closedloop/infractions.py).
+    v_min: float = 0.0  # a commanded v below this is 0: stopped
+    turn_clearance_ahead: float = 0.15  # m: turn_clearance for the points ahead of the axle
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -286,11 +292,13 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         px, py, hit = jnp.asarray(bx.ravel()), jnp.asarray(by.ravel()), (road | signs).ravel()
     # slower where the path bends hard (tight curves, recoveries): a held command turns the robot less far off
     v = v_max * jnp.clip((d_path - p.stop) / (p.slow - p.stop), 0.0, 1.0) / (1.0 + p.curve_slow * jnp.abs(curvature))
+    v = jnp.where(v < p.v_min, 0.0, v)
     omega = jnp.clip(p.speed_gain * v * curvature / p.yaw_gain, -omega_max, omega_max)
     # stopped: stand still, or (turn_stopped) turn in place towards the lane, which brings a remembered object
     # back into view (where pass_stopped can act on it) or the robot back along its lane, if nothing is so near
     # that the turning body would touch it
-    room = jnp.min(jnp.where(hit, jnp.hypot(px, py), 1e3)) > p.turn_clearance
+    clearance = jnp.where(px > 0, p.turn_clearance_ahead, p.turn_clearance)  # (n,) m
+    room = jnp.all(~hit | (jnp.hypot(px, py) > clearance))
     turn = jnp.where(room, jnp.sign(wanted) * min(p.turn_stopped, omega_max), 0.0)
     omega = jnp.where(v > 0, omega, turn)
 
