@@ -157,8 +157,14 @@ def test_fifth_round_candidates_stop_a_creeping_robot_and_let_it_turn_beside_wha
     _, stops = drive(creep, config=fifth)
     assert float(stops["v"]) == 0.0
     near = lane_map(0.1825, -0.0825, obstacles=[(0.14, 0.05), (0.25, 0.315)])  # the turn test's near case
-    _, turns = drive(near, config=fifth)
+    phi, turns = drive(near, config=fifth)
     assert float(turns["v"]) == 0.0 and float(turns["omega"]) == P.turn_stopped
+    # turn_hold: a robot already turning right where it stands goes on turning right, though the lane is left
+    held = dataclasses.replace(fifth, ground=dataclasses.replace(fifth.ground, turn_hold=True))
+    right = phi.at[5].set(-P.turn_stopped)
+    _, flips = _steer(near, right, fifth, ASPECT)
+    _, holds = _steer(near, right, held, ASPECT)
+    assert float(flips["omega"]) == P.turn_stopped and float(holds["omega"]) == -P.turn_stopped
 
 
 def test_an_object_on_the_arc_driven_is_dodged_on_the_road_side_that_is_free():

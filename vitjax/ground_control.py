@@ -129,6 +129,7 @@ class GroundParams:
     # from the axle, sweep a smaller circle than its rear ones (0.13 m: the harness's DB18 body, nav/closedloop/infractions.py).
     v_min: float = 0.0  # a commanded v below this is 0: stopped
     turn_clearance_ahead: float = 0.15  # m: turn_clearance for the points ahead of the axle
+    turn_hold: bool = False  # a turn in place keeps the side it started on while the robot stands
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -299,7 +300,11 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
     # that the turning body would touch it
     clearance = jnp.where(px > 0, p.turn_clearance_ahead, p.turn_clearance)  # (n,) m
     room = jnp.all(~hit | (jnp.hypot(px, py) > clearance))
-    turn = jnp.where(room, jnp.sign(wanted) * min(p.turn_stopped, omega_max), 0.0)
+    # turn_hold: a turn once started keeps its side while the robot stands (with the lines out of view, the lane
+    # law's sign flips from frame to frame and the robot rocks where it stands)
+    turning = (phi[4] <= 0.0) & (phi[5] != 0.0) & p.turn_hold
+    turn_side = jnp.where(turning, jnp.sign(phi[5]), jnp.sign(wanted))
+    turn = jnp.where(room, turn_side * min(p.turn_stopped, omega_max), 0.0)
     omega = jnp.where(v > 0, omega, turn)
 
     lines = (yellow | white).reshape(gh, gw).astype(jnp.float32)
