@@ -268,7 +268,7 @@ def test_lane_following_reads_the_lines_only():
 
 
 def test_lane_following_drives_as_the_second_round():
-    """Task "lane" sees no objects: the frozen third round's commands equal the second round's exactly, in a
+    """Task "lane" sees no objects: the default (fourth) round's commands equal the second round's exactly, in a
     straight, a tight curve and an offset (the lane rows of commit 84cf0bc stand for both)."""
     x, y = camera.patch_ground_points(G, G, ASPECT)
     curve = np.zeros((G, G), np.int32)
