@@ -126,7 +126,10 @@ class GroundParams:
     # Candidates for a fifth round, off (not tuned; round four's held-out stucks): the speed law creeps towards
     # its zero for ever (v 0.00x, never "stopped", so neither pass_stopped nor the turn acts), and an object
     # whose bottom edge is below the view is within turn_clearance although the body's front corners, 0.09 m
-    # from the axle, sweep a smaller circle than its rear ones (0.13 m: the harness's DB18 body, nav/closedloop/infractions.py).
+    # from the axle, sweep a smaller circle than its rear ones (0.13 m: the harness's DB18 body,
+    # nav/closedloop/infractions.py).
+    # Tried together on training layouts 0 and 37 (v_min 0.02, turn_clearance_ahead 0.11, turn_hold): the stuck
+    # became a collision, the body swinging into the duckiebot it turned beside; not frozen.
     v_min: float = 0.0  # a commanded v below this is 0: stopped
     turn_clearance_ahead: float = 0.15  # m: turn_clearance for the points ahead of the axle
     turn_hold: bool = False  # a turn in place keeps the side it started on while the robot stands
