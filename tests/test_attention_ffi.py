@@ -6,6 +6,7 @@ Run from the repo root:  .venv/bin/python -m pytest -q tests/test_attention_ffi.
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -67,17 +68,45 @@ def rounded(*xs):
 
 
 @pytest.mark.parametrize("n", [7, 49, 901, 3601])
-def test_bf16_inputs_are_widened_exactly_and_summed_in_float32(n):
-    """dtype="bfloat16": the kernel's result is float64's on the bf16-rounded inputs within float32 rounding
-    (the scale, 1/8, is exact in bf16), and the JAX bf16 attention's within its bound (it also rounds the
-    probabilities to bf16 before they meet v)."""
+def test_bf16_inputs_run_in_float32_or_as_bf16_dot_products(n):
+    """dtype="bfloat16", against float64 on the bf16-rounded inputs (rounding q then scaling by 1/8 is scaling
+    then rounding: a power of two). Widened exactly (no AVX512-BF16): within float32 rounding of it. As bf16 dot
+    products: the probabilities are rounded to bf16 before they meet v, as the JAX bf16 attention rounds them, and
+    the kernel is as close to float64 as that attention is. Both stay within the JAX bf16 attention's bound."""
     q, k, v = qkv(n, seed=n, scale=2.0)
     ours = np.asarray(jax.jit(attention.fused_attention, static_argnums=3)(q, k, v, "bfloat16"))
-    ref = dense64(*rounded(q, k, v))  # rounding q then scaling by 1/8 is scaling then rounding: a power of two
+    ref = dense64(*rounded(q, k, v))
     scale = np.abs(ref).max()
-    assert np.abs(ours - ref).max() <= 1e-5 * scale
     jax_bf16 = np.asarray(attention.chunked_attention(q, k, v, chunk=256, dtype="bfloat16"))
+    if attention_ffi.bf16_dot_products():
+        assert 1e-5 * scale < np.abs(ours - ref).max() <= 1.5 * np.abs(jax_bf16 - ref).max()
+    else:
+        assert np.abs(ours - ref).max() <= 1e-5 * scale
     assert np.abs(ours - jax_bf16).max() <= 2e-2 * scale
+
+
+OTHER_BUILD = ("import json, numpy as np, jax, jax.numpy as jnp; from vitjax import attention; "
+               "from vitjax.kernels import attention_ffi; r = np.random.default_rng(6); "
+               "q, k, v = (jnp.asarray(2 * r.standard_normal((1, 901, 6, 64)), jnp.float32) for _ in range(3)); "
+               "ref = attention.dense_attention(q, k, v, return_probs=False)[0]; "
+               "q16, k16, v16 = (x.astype(jnp.bfloat16).astype(jnp.float32) for x in (q, k, v)); "
+               "ref16 = attention.dense_attention(q16, k16, v16, return_probs=False)[0]; "
+               "err = lambda a, b: float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))); "
+               "print(json.dumps({'isa': attention_ffi.isa(), 'f32': err(attention.fused_attention(q, k, v), ref), "
+               "'bf16': err(attention.fused_attention(q, k, v, 'bfloat16'), ref16)}))")
+
+
+@pytest.mark.parametrize("flags, not_isa", [("-mno-avx512f", "avx512"), ("-mno-avx512bf16", "avx512 + avx512-bf16")])
+def test_the_narrower_vector_paths_agree(tmp_path, flags, not_isa):
+    """The AVX2 path (-mno-avx512f) and the AVX-512 path without bf16 dot products (-mno-avx512bf16), built here
+    through $VITJAX_KERNEL_FLAGS, whatever this CPU has: float32 and widened bf16 within float32 rounding of the
+    JAX attention on the same (rounded) inputs."""
+    env = dict(os.environ, VITJAX_KERNEL_FLAGS=flags, VITJAX_KERNEL_CACHE=str(tmp_path))
+    done = subprocess.run([sys.executable, "-c", OTHER_BUILD], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-500:]
+    got = json.loads(done.stdout.splitlines()[-1])
+    assert not got["isa"].startswith(not_isa)
+    assert got["f32"] <= 1e-5 and got["bf16"] <= 1e-5
 
 
 def test_bf16_gradients_are_the_chunked_bf16_backward():

@@ -1,16 +1,20 @@
 // Fused multi-head softmax attention for XLA:CPU, registered with jax.ffi (vitjax/kernels/attention_ffi.py builds and
-// loads it). Flash-style forward: per (batch, head) the keys are transposed once, then each block of query rows
-// runs over the keys in blocks with an online softmax, so nothing N x N is ever in memory.
+// loads it). Flash-style forward: per (batch, head) the keys are laid out for the score tiles once, then each
+// block of query rows runs over the keys in blocks with an online softmax, so nothing N x N is ever in memory.
 //
 //   inputs  q (..., N, D) already scaled by 1/sqrt(D), k (..., N, D), v (..., N, D): float32, or bfloat16
-//           (VitjaxAttentionBF16: widened to float32 once per head, every product and sum in float32), leading
-//           axes (batch, heads, and any vmap adds) flattened into one
+//           (VitjaxAttentionBF16), leading axes (batch, heads, and any vmap adds) flattened into one
 //   outputs out (..., N, D) float32, lse (..., N) float32 (each row's log-sum-exp, for the JAX backward)
 //
-// Vectorised with GCC vector extensions (8 floats; -march=native picks AVX2/FMA or AVX-512 encodings), D a
-// multiple of 16. Work is (batch x head x query block) items shared through an atomic counter by the calling
-// thread and tasks on XLA's intra-op thread pool: the caller never waits on a task that has not started, so a
-// busy pool only means the caller does more of the work itself.
+// Vectorised with GCC vector extensions, W floats wide: 16 where the compiler targets AVX-512 (-march=native on
+// such a CPU), else 8 (AVX2/FMA); D a multiple of 16. bfloat16 inputs take one of two paths, fixed at build:
+// - with AVX512-BF16: q k^T and p v as bf16 dot products (vdpbf16ps, float32 accumulation); the products of two
+//   bf16 numbers are exact in float32, and the probabilities are rounded to bf16 before they meet v, as the JAX
+//   bf16 attention rounds them;
+// - otherwise: widened exactly to float32 once per head, every product and sum in float32.
+// vitjax_attention_isa() names the path this build runs. Work is (batch x head x query block) items shared
+// through an atomic counter by the calling thread and tasks on XLA's intra-op thread pool: the caller never
+// waits on a task that has not started, so a busy pool only means the caller does more of the work itself.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -19,7 +23,13 @@
 #include <cstring>
 #include <memory>
 #include <mutex>
+#include <utility>
 #include <vector>
+
+#if defined(__AVX512BF16__) && defined(__AVX512F__)
+#include <immintrin.h>
+#define VITJAX_DPBF16 1
+#endif
 
 #include "xla/ffi/api/ffi.h"
 
@@ -27,36 +37,56 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-typedef float v8 __attribute__((vector_size(32)));
-typedef float v8u __attribute__((vector_size(32), aligned(4)));  // unaligned loads and stores
-typedef int32_t v8i __attribute__((vector_size(32)));
-
-constexpr int kRows = 6;        // query rows per micro-tile: 12 accumulators of the score tile, 2 vectors wide
-constexpr int kKeyBlock = 128;  // keys per online-softmax step
-constexpr int kQueryBlock = 48; // query rows per work item (8 micro-tiles)
+#if defined(__AVX512F__)
+constexpr int W = 16;  // floats per vector
+constexpr int kRows = 12;  // query rows per micro-tile: 24 accumulators of the score tile (of 32 registers)
+constexpr int kKeyBlock = 512;  // keys per online-softmax step (the fastest of 128-1024 on an AVX512-BF16 EPYC)
+#else
+constexpr int W = 8;
+constexpr int kRows = 6;  // 12 accumulators (of 16 registers)
+constexpr int kKeyBlock = 128;  // the fastest on an AVX2-only EPYC
+#endif
+constexpr int kTile = 2 * W;    // keys per score micro-tile, value columns per value micro-tile (divides kKeyBlock)
+constexpr int kQueryBlock = 48; // query rows per work item (a multiple of kRows)
 constexpr int kMaxHeadDim = 128;  // ViT-S: 64
 
-inline v8 load(const float* p) { return *reinterpret_cast<const v8u*>(p); }
-inline void store(float* p, v8 x) { *reinterpret_cast<v8u*>(p) = x; }
-inline v8 splat(float x) { return v8{x, x, x, x, x, x, x, x}; }
+typedef float vf __attribute__((vector_size(4 * W)));
+typedef float vfu __attribute__((vector_size(4 * W), aligned(4)));  // unaligned loads and stores
+typedef int32_t vi __attribute__((vector_size(4 * W)));
+
+const char* isa_name() {
+#if defined(VITJAX_DPBF16)
+  return "avx512 + avx512-bf16 dot products";
+#elif defined(__AVX512F__)
+  return "avx512";
+#elif defined(__AVX2__) && defined(__FMA__)
+  return "avx2 + fma";
+#else
+  return "generic vectors";
+#endif
+}
+
+inline vf load(const float* p) { return *reinterpret_cast<const vfu*>(p); }
+inline void store(float* p, vf x) { *reinterpret_cast<vfu*>(p) = x; }
+inline vf splat(float x) { return vf{} + x; }
 
 // exp(x) for x <= 0 (scores minus their row maximum): 2^n * p(r), r = x - n ln2 in [-ln2/2, ln2/2], p of degree 6
 // (relative error about 2e-7); below -87 it is 0 as far as float32 is concerned.
-inline v8 exp_neg(v8 x) {
+inline vf exp_neg(vf x) {
   x = x < splat(-87.0f) ? splat(-87.0f) : x;
-  v8 t = x * splat(1.44269504088896341f) - splat(0.5f);
-  v8i n = __builtin_convertvector(t, v8i);  // truncation toward 0 of a negative number: ceil, i.e. round(x log2 e)
-  v8 nf = __builtin_convertvector(n, v8);
-  v8 r = x - nf * splat(0.693145751953125f) - nf * splat(1.428606765330187e-06f);
-  v8 p = splat(1.3888949e-3f);
+  vf t = x * splat(1.44269504088896341f) - splat(0.5f);
+  vi n = __builtin_convertvector(t, vi);  // truncation toward 0 of a negative number: ceil, i.e. round(x log2 e)
+  vf nf = __builtin_convertvector(n, vf);
+  vf r = x - nf * splat(0.693145751953125f) - nf * splat(1.428606765330187e-06f);
+  vf p = splat(1.3888949e-3f);
   p = p * r + splat(8.3333414e-3f);
   p = p * r + splat(4.1666665e-2f);
   p = p * r + splat(1.6666666e-1f);
   p = p * r + splat(0.5f);
   p = p * r + splat(1.0f);
   p = p * r + splat(1.0f);
-  v8i bits = (n + 127) << 23;
-  v8 scale;
+  vi bits = (n + 127) << 23;
+  vf scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
 }
@@ -69,118 +99,203 @@ inline float widen(uint16_t h) {
   return f;
 }
 
-inline float hmax(v8 x) {
+inline float hmax(vf x) {
   float m = x[0];
-  for (int i = 1; i < 8; ++i) m = std::max(m, x[i]);
+  for (int i = 1; i < W; ++i) m = std::max(m, x[i]);
   return m;
 }
 
-inline float hsum(v8 x) {
+inline float hsum(vf x) {
   float s = 0.0f;
-  for (int i = 0; i < 8; ++i) s += x[i];
+  for (int i = 0; i < W; ++i) s += x[i];
   return s;
 }
 
-// scores[r][j] = sum_d q[r][d] * kt[d][j] for R rows and `nk` keys (a multiple of 16) of a key block.
+// scores[r][j] = sum_d q[r][d] * kt[d][j] for R rows and `nk` keys (a multiple of kTile) of a key block;
+// kt is (D, n_keys).
 template <int R>
 void score_tile(const float* q, int64_t d_model, const float* kt, int64_t n_keys, int nk, float* scores) {
-  for (int j = 0; j < nk; j += 16) {
-    v8 acc[R][2];
+  for (int j = 0; j < nk; j += kTile) {
+    vf acc[R][2];
     for (int r = 0; r < R; ++r) acc[r][0] = acc[r][1] = splat(0.0f);
     for (int64_t d = 0; d < d_model; ++d) {
       const float* kd = kt + d * n_keys + j;
-      v8 k0 = load(kd), k1 = load(kd + 8);
+      vf k0 = load(kd), k1 = load(kd + W);
       for (int r = 0; r < R; ++r) {
-        v8 qr = splat(q[r * d_model + d]);
+        vf qr = splat(q[r * d_model + d]);
         acc[r][0] += qr * k0;
         acc[r][1] += qr * k1;
       }
     }
     for (int r = 0; r < R; ++r) {
       store(scores + r * kKeyBlock + j, acc[r][0]);
-      store(scores + r * kKeyBlock + j + 8, acc[r][1]);
+      store(scores + r * kKeyBlock + j + W, acc[r][1]);
     }
   }
 }
 
-// acc[r][:] += sum_j p[r][j] * v[j][:] for R rows, nk keys of the block, D columns (a multiple of 16).
+// acc[r][c0:c0+V*W] += sum_j p[r][j] * v[j][c0:c0+V*W] for R rows and nk keys of the block.
+template <int R, int V>
+void value_cols(const float* p, const float* v, int64_t d_model, int nk, float* acc, int64_t c0) {
+  vf a[R][V];
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < V; ++u) a[r][u] = load(acc + r * d_model + c0 + u * W);
+  for (int j = 0; j < nk; ++j) {
+    vf vj[V];
+    for (int u = 0; u < V; ++u) vj[u] = load(v + j * d_model + c0 + u * W);
+    for (int r = 0; r < R; ++r) {
+      vf pr = splat(p[r * kKeyBlock + j]);
+      for (int u = 0; u < V; ++u) a[r][u] += pr * vj[u];
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < V; ++u) store(acc + r * d_model + c0 + u * W, a[r][u]);
+}
+
+// The value step over all D columns (a multiple of 16: kTile-wide micro-tiles, then one of W if D % kTile).
 template <int R>
 void value_tile(const float* p, const float* v, int64_t d_model, int nk, float* acc) {
-  for (int64_t c = 0; c < d_model; c += 16) {
-    v8 a[R][2];
-    for (int r = 0; r < R; ++r) {
-      a[r][0] = load(acc + r * d_model + c);
-      a[r][1] = load(acc + r * d_model + c + 8);
-    }
-    for (int j = 0; j < nk; ++j) {
-      const float* vj = v + j * d_model + c;
-      v8 v0 = load(vj), v1 = load(vj + 8);
+  int64_t c = 0;
+  for (; c + kTile <= d_model; c += kTile) value_cols<R, 2>(p, v, d_model, nk, acc, c);
+  for (; c < d_model; c += W) value_cols<R, 1>(p, v, d_model, nk, acc, c);
+}
+
+#if defined(VITJAX_DPBF16)
+// The bf16 layouts, written once per head: K as (D/2, n_keys, 2) and V as (n_keys/2, D, 2), pairs along the axis
+// each dot product sums over, so one 32-bit broadcast of a (q or p) pair meets 16 keys or 16 columns.
+inline __m512bh pairs(const uint16_t* p) { return (__m512bh)_mm512_loadu_si512(p); }
+inline __m512bh splat_pair(const uint16_t* p) {
+  int32_t bits;
+  std::memcpy(&bits, p, sizeof bits);
+  return (__m512bh)_mm512_set1_epi32(bits);
+}
+
+template <int R>
+void score_tile(const uint16_t* q, int64_t d_model, const uint16_t* kp, int64_t n_keys, int nk, float* scores) {
+  for (int j = 0; j < nk; j += kTile) {
+    __m512 acc[R][2];
+    for (int r = 0; r < R; ++r) acc[r][0] = acc[r][1] = _mm512_setzero_ps();
+    for (int64_t d = 0; d < d_model; d += 2) {
+      const uint16_t* kd = kp + (d / 2 * n_keys + j) * 2;
+      __m512bh k0 = pairs(kd), k1 = pairs(kd + 2 * W);
       for (int r = 0; r < R; ++r) {
-        v8 pr = splat(p[r * kKeyBlock + j]);
-        a[r][0] += pr * v0;
-        a[r][1] += pr * v1;
+        __m512bh qr = splat_pair(q + r * d_model + d);
+        acc[r][0] = _mm512_dpbf16_ps(acc[r][0], qr, k0);
+        acc[r][1] = _mm512_dpbf16_ps(acc[r][1], qr, k1);
       }
     }
     for (int r = 0; r < R; ++r) {
-      store(acc + r * d_model + c, a[r][0]);
-      store(acc + r * d_model + c + 8, a[r][1]);
+      _mm512_storeu_ps(scores + r * kKeyBlock + j, acc[r][0]);
+      _mm512_storeu_ps(scores + r * kKeyBlock + j + W, acc[r][1]);
     }
   }
 }
+
+// p16 (R, kKeyBlock) bf16 probabilities, nk rounded up to even (the padded key is 0 in p16 and in vp).
+template <int R, int V>
+void value_cols(const uint16_t* p16, const uint16_t* vp, int64_t d_model, int nk, float* acc, int64_t c0) {
+  __m512 a[R][V];
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < V; ++u) a[r][u] = _mm512_loadu_ps(acc + r * d_model + c0 + u * W);
+  for (int j = 0; j < nk; j += 2) {
+    __m512bh vj[V];
+    for (int u = 0; u < V; ++u) vj[u] = pairs(vp + (j / 2 * d_model + c0 + u * W) * 2);
+    for (int r = 0; r < R; ++r) {
+      __m512bh pr = splat_pair(p16 + r * kKeyBlock + j);
+      for (int u = 0; u < V; ++u) a[r][u] = _mm512_dpbf16_ps(a[r][u], pr, vj[u]);
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < V; ++u) _mm512_storeu_ps(acc + r * d_model + c0 + u * W, a[r][u]);
+}
+
+template <int R>
+void value_tile(const uint16_t* p16, const uint16_t* vp, int64_t d_model, int nk, float* acc) {
+  int64_t c = 0;
+  for (; c + kTile <= d_model; c += kTile) value_cols<R, 2>(p16, vp, d_model, nk, acc, c);
+  for (; c < d_model; c += W) value_cols<R, 1>(p16, vp, d_model, nk, acc, c);
+}
+#endif
 
 // Online-softmax state of a work item's query rows: running max, running sum, unnormalised output.
 struct RowState {
   float m[kQueryBlock], l[kQueryBlock];
-  alignas(32) float acc[kQueryBlock * kMaxHeadDim];
+  alignas(64) float acc[kQueryBlock * kMaxHeadDim];
 };
 
-// One key block for R query rows (from row `r0` of the item): scores, softmax update, value accumulation.
-template <int R>
-void attend_block(const float* q, const float* kt, int64_t n_pad, const float* v, int64_t d_model, int nk,
-                  RowState& st, int r0) {
-  alignas(32) float scores[R * kKeyBlock];
-  const int nk16 = (nk + 15) / 16 * 16;  // kt is zero-padded to 16 keys; the padded scores are masked below
-  score_tile<R>(q, d_model, kt, n_pad, nk16, scores);
-  for (int r = 0; r < R; ++r) {
-    float* s = scores + r * kKeyBlock;
-    for (int j = nk; j < nk16; ++j) s[j] = -INFINITY;
-    v8 mx = splat(-INFINITY);
-    for (int j = 0; j < nk16; j += 8) mx = mx > load(s + j) ? mx : load(s + j);
-    float& m = st.m[r0 + r];
-    const float m_new = std::max(m, hmax(mx));
-    const float rescale = m == -INFINITY ? 0.0f : std::exp(m - m_new);
-    v8 sum = splat(0.0f);
-    for (int j = 0; j < nk16; j += 8) {
-      v8 e = exp_neg(load(s + j) - splat(m_new));
-      store(s + j, e);
-      sum += e;
-    }
-    st.l[r0 + r] = st.l[r0 + r] * rescale + hsum(sum);
-    m = m_new;
-    if (rescale != 1.0f) {
-      float* a = st.acc + (r0 + r) * d_model;
-      for (int64_t c = 0; c < d_model; c += 8) store(a + c, load(a + c) * splat(rescale));
-    }
+// One row's softmax step over a key block's scores s[0:nkp] (keys from nk on are padding): exponentiates s in
+// place, updates the row's max and sum, rescales its accumulated output.
+inline void softmax_step(float* s, int nk, int nkp, RowState& st, int row, int64_t d_model) {
+  for (int j = nk; j < nkp; ++j) s[j] = -INFINITY;
+  vf mx = splat(-INFINITY);
+  for (int j = 0; j < nkp; j += W) mx = mx > load(s + j) ? mx : load(s + j);
+  float& m = st.m[row];
+  const float m_new = std::max(m, hmax(mx));
+  const float rescale = m == -INFINITY ? 0.0f : std::exp(m - m_new);
+  vf sum = splat(0.0f);
+  for (int j = 0; j < nkp; j += W) {
+    vf e = exp_neg(load(s + j) - splat(m_new));
+    store(s + j, e);
+    sum += e;
   }
-  value_tile<R>(scores, v, d_model, nk, st.acc + r0 * d_model);
+  st.l[row] = st.l[row] * rescale + hsum(sum);
+  m = m_new;
+  if (rescale != 1.0f) {
+    float* a = st.acc + row * d_model;
+    for (int64_t c = 0; c < d_model; c += W) store(a + c, load(a + c) * splat(rescale));
+  }
 }
 
-using BlockFn = void (*)(const float*, const float*, int64_t, const float*, int64_t, int, RowState&, int);
-constexpr BlockFn kBlockFns[kRows + 1] = {nullptr, attend_block<1>, attend_block<2>, attend_block<3>,
-                                          attend_block<4>, attend_block<5>, attend_block<6>};
+// One key block for R query rows (from row `r0` of the item): scores, softmax update, value accumulation. T is
+// float (kt (D, n_pad), v (N, D)) or, on the bf16 dot-product path, uint16_t (the pair layouts above).
+template <int R, typename T>
+void attend_block(const T* q, const T* kt, int64_t n_pad, const T* v, int64_t d_model, int nk, RowState& st,
+                  int r0) {
+  alignas(64) float scores[R * kKeyBlock];
+  const int nkp = (nk + kTile - 1) / kTile * kTile;  // keys are zero-padded to kTile; the padded scores are masked
+  score_tile<R>(q, d_model, kt, n_pad, nkp, scores);
+  for (int r = 0; r < R; ++r) softmax_step(scores + r * kKeyBlock, nk, nkp, st, r0 + r, d_model);
+  if constexpr (sizeof(T) == 4) {
+    value_tile<R>(scores, v, d_model, nk, st.acc + r0 * d_model);
+  } else {
+#if defined(VITJAX_DPBF16)
+    alignas(64) uint16_t p16[R * kKeyBlock];
+    for (int r = 0; r < R; ++r)
+      for (int j = 0; j < nkp; j += kTile) {
+        const float* s = scores + r * kKeyBlock + j;
+        _mm512_storeu_si512(p16 + r * kKeyBlock + j,
+                            (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(s + W), _mm512_loadu_ps(s)));
+      }
+    value_tile<R>(p16, v, d_model, (nk + 1) / 2 * 2, st.acc + r0 * d_model);
+#endif
+  }
+}
 
-// `rows` (<= kQueryBlock) query rows against all keys, key block by key block: each block of K^T and V (2 x 32 KB
-// at head_dim 64) is read from cache by every micro-tile of the item, not streamed from memory once per tile.
-void attend_rows(const float* q, const float* kt, int64_t n_pad, const float* v, int64_t n, int64_t d_model,
-                 int rows, float* out, float* lse) {
+template <typename T>
+using BlockFn = void (*)(const T*, const T*, int64_t, const T*, int64_t, int, RowState&, int);
+
+template <typename T, int... Rs>
+constexpr BlockFn<T> block_fn(int rows, std::integer_sequence<int, Rs...>) {
+  constexpr BlockFn<T> fns[] = {nullptr, attend_block<Rs + 1, T>...};
+  return fns[rows];
+}
+
+// `rows` (<= kQueryBlock) query rows against all keys, key block by key block: each block of K and V (2 x 32 KB
+// at head_dim 64 in float32 with 128 keys, 2 x 128 KB with 512) is read from cache by every micro-tile of the
+// item, not streamed from memory once per tile. Element offsets of key k0: k0 in kt's rows (float) or k0 pairs (bf16), k0 * D in v (both layouts).
+template <typename T>
+void attend_rows(const T* q, const T* kt, int64_t n_pad, const T* v, int64_t n, int64_t d_model, int rows,
+                 float* out, float* lse) {
   RowState st;
   for (int r = 0; r < rows; ++r) st.m[r] = -INFINITY, st.l[r] = 0.0f;
   std::fill(st.acc, st.acc + rows * d_model, 0.0f);
+  constexpr int64_t per_key = sizeof(T) == 4 ? 1 : 2;
   for (int64_t k0 = 0; k0 < n; k0 += kKeyBlock) {
     const int nk = static_cast<int>(std::min<int64_t>(kKeyBlock, n - k0));
     for (int r0 = 0; r0 < rows; r0 += kRows) {
       const int tile = std::min(kRows, rows - r0);
-      kBlockFns[tile](q + r0 * d_model, kt + k0, n_pad, v + k0 * d_model, d_model, nk, st, r0);
+      block_fn<T>(tile, std::make_integer_sequence<int, kRows>{})(q + r0 * d_model, kt + k0 * per_key, n_pad,
+                                                                  v + k0 * d_model, d_model, nk, st, r0);
     }
   }
   for (int r = 0; r < rows; ++r) {
@@ -198,18 +313,30 @@ struct Round {
 
 struct Work {
   const float *q, *k, *v;
-  const uint16_t *q16 = nullptr, *k16 = nullptr, *v16 = nullptr;  // bfloat16 inputs, widened in round 0
+  const uint16_t *q16 = nullptr, *k16 = nullptr, *v16 = nullptr;  // bfloat16 inputs
   float *out, *lse;
   int64_t bh, n, d_model, n_pad, blocks_per_head;
-  std::vector<float> kt;  // (bh, d_model, n_pad): each head's keys transposed, zero-padded to 16 keys
-  std::vector<float> q32, v32;  // bfloat16 inputs: q and v widened, (bh, n, d_model)
-  Round rounds[2];        // 0: one item per head (transpose its keys); 1: one per (head, query block)
+  bool dot16 = false;     // bf16 inputs on the dot-product path: kp and vp, no widening
+  std::vector<float> kt;  // (bh, D, n_pad): each head's keys transposed, zero-padded to kTile keys
+  std::vector<float> q32, v32;  // bf16 inputs on the widening path: q and v widened, (bh, n, D)
+  std::vector<uint16_t> kp, vp;  // the dot-product path: (bh, D/2, n_pad, 2) and (bh, n_pad/2, D, 2)
+  Round rounds[2];        // 0: one item per head (lay out its keys); 1: one per (head, query block)
   std::mutex mu;
   std::condition_variable finished;
 
-  void transpose(int64_t h) {
-    float* th = kt.data() + h * d_model * n_pad;
+  void layout(int64_t h) {
     const int64_t at = h * n * d_model;
+    if (dot16) {
+      uint16_t* kh = kp.data() + h * d_model * n_pad;
+      uint16_t* vh = vp.data() + h * d_model * n_pad;
+      for (int64_t j = 0; j < n; ++j)
+        for (int64_t d = 0; d < d_model; ++d) {
+          kh[(d / 2 * n_pad + j) * 2 + d % 2] = k16[at + j * d_model + d];
+          vh[(j / 2 * d_model + d) * 2 + j % 2] = v16[at + j * d_model + d];
+        }
+      return;
+    }
+    float* th = kt.data() + h * d_model * n_pad;
     if (k16 == nullptr) {
       for (int64_t j = 0; j < n; ++j)
         for (int64_t d = 0; d < d_model; ++d) th[d * n_pad + j] = k[at + j * d_model + d];
@@ -223,8 +350,18 @@ struct Work {
   void attend(int64_t item) {
     const int64_t h = item / blocks_per_head, blk = item % blocks_per_head;
     const int64_t row0 = blk * kQueryBlock, row1 = std::min(n, row0 + kQueryBlock);
+    const int rows = static_cast<int>(row1 - row0);
+    float* o = out + (h * n + row0) * d_model;
+    float* l = lse + h * n + row0;
+#if defined(VITJAX_DPBF16)
+    if (dot16) {
+      attend_rows(q16 + (h * n + row0) * d_model, kp.data() + h * d_model * n_pad, n_pad,
+                  vp.data() + h * d_model * n_pad, n, d_model, rows, o, l);
+      return;
+    }
+#endif
     attend_rows(q + (h * n + row0) * d_model, kt.data() + h * d_model * n_pad, n_pad, v + h * n * d_model, n,
-                d_model, static_cast<int>(row1 - row0), out + (h * n + row0) * d_model, lse + h * n + row0);
+                d_model, rows, o, l);
   }
 
   void drain(int which) {
@@ -232,7 +369,7 @@ struct Work {
     for (;;) {
       const int64_t item = round.next.fetch_add(1);
       if (item >= round.end) return;
-      which == 0 ? transpose(item) : attend(item);
+      which == 0 ? layout(item) : attend(item);
       if (round.done.fetch_add(1) + 1 == round.end) {
         std::lock_guard<std::mutex> lock(mu);
         finished.notify_all();
@@ -257,22 +394,30 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<T> q, ffi::Buffer<T>
   if (d_model % 16 != 0 || d_model > kMaxHeadDim)
     return ffi::Error::InvalidArgument("attention: head_dim must be a multiple of 16, at most 128");
   auto work = std::make_shared<Work>();
+  work->bh = bh, work->n = n, work->d_model = d_model;
+  work->n_pad = (n + kTile - 1) / kTile * kTile;
+  work->blocks_per_head = (n + kQueryBlock - 1) / kQueryBlock;
   if constexpr (T == ffi::DataType::F32) {
     work->q = q.typed_data(), work->k = k.typed_data(), work->v = v.typed_data();
   } else {
-    work->q16 = q.typed_data(), work->k16 = k.typed_data(), work->v16 = v.typed_data();
+    work->q16 = reinterpret_cast<const uint16_t*>(q.typed_data());
+    work->k16 = reinterpret_cast<const uint16_t*>(k.typed_data());
+    work->v16 = reinterpret_cast<const uint16_t*>(v.typed_data());
+#if defined(VITJAX_DPBF16)
+    work->dot16 = true;
+    work->kp.assign(bh * d_model * work->n_pad, 0);
+    work->vp.assign(bh * d_model * work->n_pad, 0);
+#else
     work->q32.resize(bh * n * d_model), work->v32.resize(bh * n * d_model);
     work->q = work->q32.data(), work->k = nullptr, work->v = work->v32.data();
+#endif
   }
+  if (!work->dot16) work->kt.assign(bh * d_model * work->n_pad, 0.0f);
   work->out = out->typed_data(), work->lse = lse->typed_data();
-  work->bh = bh, work->n = n, work->d_model = d_model;
-  work->n_pad = (work->n + 15) / 16 * 16;
-  work->blocks_per_head = (work->n + kQueryBlock - 1) / kQueryBlock;
-  work->kt.assign(work->bh * d_model * work->n_pad, 0.0f);
-  work->rounds[0].end = work->bh;
-  work->rounds[1].end = work->bh * work->blocks_per_head;
+  work->rounds[0].end = bh;
+  work->rounds[1].end = bh * work->blocks_per_head;
   const int64_t threads = std::max<int64_t>(0, pool.num_threads());
-  for (int which : {0, 1}) {  // the transposes must be done before any query block reads them
+  for (int which : {0, 1}) {  // the layouts must be done before any query block reads them
     const int64_t helpers = std::min<int64_t>(threads, work->rounds[which].end - 1);
     for (int64_t t = 0; t < helpers; ++t) pool.Schedule([work, which] { work->drain(which); });
     work->drain(which);
@@ -282,6 +427,8 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<T> q, ffi::Buffer<T>
 }
 
 }  // namespace
+
+extern "C" const char* vitjax_attention_isa() { return isa_name(); }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VitjaxAttentionF32, attention_impl<ffi::DataType::F32>,
                               ffi::Ffi::Bind()

@@ -5,7 +5,8 @@
     build.status("attention_cpu")          # one line: which path runs and why
 
 The shared library is compiled with the system C++ compiler (`$CXX`, else g++ or c++) for this CPU
-(-march=native) against XLA's FFI headers that jaxlib ships (jax.ffi.include_dir()), into a cache keyed by the
+(-march=native, plus any flags in `$VITJAX_KERNEL_FLAGS`: e.g. "-mno-avx512f" builds the AVX2 path on an
+AVX-512 CPU) against XLA's FFI headers that jaxlib ships (jax.ffi.include_dir()), into a cache keyed by the
 source's hash, the flags, jaxlib's version and the CPU's flags (`$VITJAX_KERNEL_CACHE`, default
 ~/.cache/vitjax/kernels), written atomically, so two processes building at once both end with a whole file.
 When no compiler is found or the build fails, `load` returns None and `status` says why: the caller falls back
@@ -24,6 +25,11 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
+
+
+def flags() -> tuple[str, ...]:
+    """FLAGS and the extra ones `$VITJAX_KERNEL_FLAGS` asks for."""
+    return FLAGS + tuple(os.environ.get("VITJAX_KERNEL_FLAGS", "").split())
 _failures: dict[str, str] = {}
 
 
@@ -54,7 +60,7 @@ def library_path(name: str, cxx: str) -> Path:
     import jaxlib
 
     source = (HERE / f"{name}.cc").read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), cxx.encode(),
+    key = hashlib.sha256(b"\0".join([source, " ".join(flags()).encode(), cxx.encode(),
                                      jaxlib.__version__.encode(), cpu_flags().encode()])).hexdigest()[:16]
     return cache_dir() / f"{name}-{key}.so"
 
@@ -66,7 +72,7 @@ def _compile(name: str, cxx: str, out: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=out.name, suffix=".tmp", dir=out.parent)
     os.close(fd)
     try:
-        cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(HERE / f"{name}.cc"), "-o", tmp]
+        cmd = [cxx, *flags(), f"-I{jax.ffi.include_dir()}", str(HERE / f"{name}.cc"), "-o", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
             last = (done.stderr.strip().splitlines() or ["no output"])[-1]
