@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from convert import dino_names
-from vitjax import attention, heads, matmul, pos_embed, segmenter, vit
+from vitjax import attention, heads, layers, matmul, pos_embed, segmenter, vit
 from vitjax.execution import Execution
 
 # DINO's names, spelled out here (not read from the code under test): the module must produce exactly these.
@@ -65,7 +65,7 @@ def _reference_forward(p, x, cfg):
         qkv = dense(q["attn"]["qkv"], norm(q["norm1"], t)).reshape(b, -1, 3, 6, 64)
         a, _ = attention.multi_head_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], chunk=256)
         t = t + dense(q["attn"]["proj"], a.reshape(b, -1, 384))
-        t = t + dense(q["mlp"]["fc2"], jax.nn.gelu(dense(q["mlp"]["fc1"], norm(q["norm2"], t)), approximate=False))
+        t = t + dense(q["mlp"]["fc2"], layers.gelu(dense(q["mlp"]["fc1"], norm(q["norm2"], t))))
     return norm(p["norm"], t)
 
 
@@ -145,3 +145,15 @@ def test_segmenter_module_is_backbone_then_head():
     lp = segmenter.PatchSegmenter(cfg).apply(variables, images)
     np.testing.assert_array_equal(np.asarray(lp), np.asarray(segmenter.log_probs(variables["params"], images, cfg)))
     assert lp.shape == (1, 3, 4, 5)
+
+
+def test_gelu_is_torchs_exact_gelu_value_and_gradient():
+    """layers.gelu (the erf form torch uses) against torch.nn.functional.gelu, and its gradient against jax.nn.gelu's
+    exact form (erfc): the same function, computed the faster way on XLA:CPU."""
+    torch = pytest.importorskip("torch")
+    x = np.linspace(-12.0, 12.0, 20001, dtype=np.float32)
+    ref = torch.nn.functional.gelu(torch.from_numpy(x.copy())).numpy()
+    assert np.abs(np.asarray(layers.gelu(jnp.asarray(x))) - ref).max() <= 2e-6
+    ours = jax.vmap(jax.grad(layers.gelu))(jnp.asarray(x))
+    theirs = jax.vmap(jax.grad(lambda y: jax.nn.gelu(y, approximate=False)))(jnp.asarray(x))
+    assert np.abs(np.asarray(ours) - np.asarray(theirs)).max() <= 1e-5

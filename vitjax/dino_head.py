@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from vitjax import execution as execution_lib
 from vitjax import matmul, param_tree
 from vitjax.execution import DEFAULT, Execution
-from vitjax.layers import Dense, torch_uniform
+from vitjax.layers import Dense, gelu, torch_uniform
 
 NORMALIZE_EPS = 1e-12  # torch.nn.functional.normalize's default eps (the norm is clamped to it)
 
@@ -89,7 +89,7 @@ class MLP(nn.Module):
         widths = (c.hidden_dim,) * (c.nlayers - 1) + (c.bottleneck_dim,)
         for i, (name, width) in enumerate(zip(c.mlp_names, widths)):
             if i:
-                x = jax.nn.gelu(x, approximate=False)  # nn.GELU: exact erf
+                x = gelu(x)  # nn.GELU: exact erf
             x = Dense(width, self.execution, name=name)(x)
         return x
 

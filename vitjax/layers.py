@@ -25,6 +25,12 @@ from vitjax.execution import DEFAULT, Execution
 Initializer = Callable[..., jax.Array]
 
 
+def gelu(x):
+    """Exact (erf) GELU the way torch.nn.GELU computes it: x * 0.5 * (1 + erf(x / sqrt(2))). jax.nn.gelu's exact
+    form goes through erfc, which XLA:CPU evaluates several times more slowly; the two agree with torch alike."""
+    return x * 0.5 * (1.0 + jax.lax.erf(x * jnp.asarray(math.sqrt(0.5), x.dtype)))
+
+
 def trunc_normal_002(key, shape, dtype=jnp.float32):
     return 0.02 * jax.random.truncated_normal(key, -2.0 / 0.02, 2.0 / 0.02, shape, dtype)
 

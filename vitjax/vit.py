@@ -39,7 +39,7 @@ from vitjax import matmul, param_tree, resolution, store
 from vitjax import drop_path as drop_path_lib
 from vitjax import pos_embed as pos_embed_lib
 from vitjax.execution import DEFAULT, Execution
-from vitjax.layers import Dense, LayerNorm, torch_uniform, trunc_normal_002
+from vitjax.layers import Dense, LayerNorm, gelu, torch_uniform, trunc_normal_002
 
 # The dotted-name helpers, here too because every user of vit params needs them.
 flatten, unflatten, param_count = param_tree.flatten, param_tree.unflatten, param_tree.param_count
@@ -147,7 +147,7 @@ class Mlp(nn.Module):
     @nn.compact
     def __call__(self, x):
         y = Dense(self.config.mlp_dim, self.execution, name="fc1")(x)
-        y = jax.nn.gelu(y, approximate=False)  # exact (erf) GELU, like nn.GELU
+        y = gelu(y)  # (B, N, 1536), exact (erf) GELU, like nn.GELU
         return Dense(self.config.dim, self.execution, name="fc2")(y)
 
 

@@ -42,7 +42,7 @@ from nav.bench import pipelines
 from cli.one_line_parser import OneLineParser
 from cli import results_json
 from cli.exit_codes import EXIT_REFUSED
-from vitjax import attention, execution as execution_lib, matmul, vit
+from vitjax import attention, execution as execution_lib, layers, matmul, vit
 from vitjax.resolution import resolution_error
 
 MODULE = "nav.bench.profile_step"
@@ -114,7 +114,7 @@ def profile_row(depth: int, r: int, compute_dtype, chunk, reps: int, rounds: int
                                 (q, k, v)), depth)],
         "attention": [(timer(whole_attention, (q, k, v)), depth)],
         "layernorm": [(timer(ln, (x,)), 2 * depth + 1)],
-        "gelu": [(timer(jax.jit(lambda y: jax.nn.gelu(y, approximate=False)), (x_mlp,)), depth)],
+        "gelu": [(timer(jax.jit(layers.gelu), (x_mlp,)), depth)],
         "step": [(timer(lambda: run(), ()), 1)],
         "square": [(timer(jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32)), (square,)), 1)],
     }
