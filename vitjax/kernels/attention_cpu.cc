@@ -70,17 +70,22 @@ inline vf load(const float* p) { return *reinterpret_cast<const vfu*>(p); }
 inline void store(float* p, vf x) { *reinterpret_cast<vfu*>(p) = x; }
 inline vf splat(float x) { return vf{} + x; }
 
-// exp(x) for x <= 0 (scores minus their row maximum): 2^n * p(r), r = x - n ln2 in [-ln2/2, ln2/2], p of degree 6
-// (relative error about 2e-7); below -87 it is 0 as far as float32 is concerned.
+// exp(x) for x <= 0 (scores minus their row maximum): 2^n * p(r), r = x - n ln2 in [-ln2/2, ln2/2], p its Taylor
+// polynomial of degree 6 (relative error about 2e-7) or 4 (about 4e-5: for probabilities that are rounded to
+// bf16, 2^-9, anyway); below -87 it is 0 as far as float32 is concerned.
+template <int Degree>
 inline vf exp_neg(vf x) {
   x = x < splat(-87.0f) ? splat(-87.0f) : x;
   vf t = x * splat(1.44269504088896341f) - splat(0.5f);
   vi n = __builtin_convertvector(t, vi);  // truncation toward 0 of a negative number: ceil, i.e. round(x log2 e)
   vf nf = __builtin_convertvector(n, vf);
   vf r = x - nf * splat(0.693145751953125f) - nf * splat(1.428606765330187e-06f);
-  vf p = splat(1.3888949e-3f);
-  p = p * r + splat(8.3333414e-3f);
-  p = p * r + splat(4.1666665e-2f);
+  vf p = splat(4.1666665e-2f);
+  if constexpr (Degree == 6) {
+    p = splat(1.3888949e-3f);
+    p = p * r + splat(8.3333414e-3f);
+    p = p * r + splat(4.1666665e-2f);
+  }
   p = p * r + splat(1.6666666e-1f);
   p = p * r + splat(0.5f);
   p = p * r + splat(1.0f);
@@ -105,17 +110,30 @@ inline float hmax(vf x) {
   return m;
 }
 
+inline vf vmax(vf a, vf b) { return a > b ? a : b; }
+
+// Scores of keys from nk on (the zero padding of the last tile) become -inf; key0 is x's first key.
+inline vf mask_padding(vf x, int key0, int nk) {
+  if (key0 + W <= nk) return x;
+  vi lane;
+  for (int i = 0; i < W; ++i) lane[i] = key0 + i;
+  return lane < nk ? x : splat(-INFINITY);
+}
+
 inline float hsum(vf x) {
   float s = 0.0f;
   for (int i = 0; i < W; ++i) s += x[i];
   return s;
 }
 
-// scores[r][j] = sum_d q[r][d] * kt[d][j] for R rows and `nk` keys (a multiple of kTile) of a key block;
-// kt is (D, n_keys).
+// scores[r][j] = sum_d q[r][d] * kt[d][j] for R rows and the nkp keys (nk of them real, nkp a multiple of kTile)
+// of a key block, kt (D, n_keys); row_max[r] = the row's largest score (the padding's are -inf).
 template <int R>
-void score_tile(const float* q, int64_t d_model, const float* kt, int64_t n_keys, int nk, float* scores) {
-  for (int j = 0; j < nk; j += kTile) {
+void score_tile(const float* q, int64_t d_model, const float* kt, int64_t n_keys, int nk, int nkp, float* scores,
+                float* row_max) {
+  vf mx[R];
+  for (int r = 0; r < R; ++r) mx[r] = splat(-INFINITY);
+  for (int j = 0; j < nkp; j += kTile) {
     vf acc[R][2];
     for (int r = 0; r < R; ++r) acc[r][0] = acc[r][1] = splat(0.0f);
     for (int64_t d = 0; d < d_model; ++d) {
@@ -127,11 +145,14 @@ void score_tile(const float* q, int64_t d_model, const float* kt, int64_t n_keys
         acc[r][1] += qr * k1;
       }
     }
-    for (int r = 0; r < R; ++r) {
-      store(scores + r * kKeyBlock + j, acc[r][0]);
-      store(scores + r * kKeyBlock + j + W, acc[r][1]);
-    }
+    for (int r = 0; r < R; ++r)
+      for (int u = 0; u < 2; ++u) {
+        const vf x = mask_padding(acc[r][u], j + u * W, nk);
+        store(scores + r * kKeyBlock + j + u * W, x);
+        mx[r] = vmax(mx[r], x);
+      }
   }
+  for (int r = 0; r < R; ++r) row_max[r] = hmax(mx[r]);
 }
 
 // acc[r][c0:c0+V*W] += sum_j p[r][j] * v[j][c0:c0+V*W] for R rows and nk keys of the block.
@@ -171,8 +192,11 @@ inline __m512bh splat_pair(const uint16_t* p) {
 }
 
 template <int R>
-void score_tile(const uint16_t* q, int64_t d_model, const uint16_t* kp, int64_t n_keys, int nk, float* scores) {
-  for (int j = 0; j < nk; j += kTile) {
+void score_tile(const uint16_t* q, int64_t d_model, const uint16_t* kp, int64_t n_keys, int nk, int nkp,
+                float* scores, float* row_max) {
+  vf mx[R];
+  for (int r = 0; r < R; ++r) mx[r] = splat(-INFINITY);
+  for (int j = 0; j < nkp; j += kTile) {
     __m512 acc[R][2];
     for (int r = 0; r < R; ++r) acc[r][0] = acc[r][1] = _mm512_setzero_ps();
     for (int64_t d = 0; d < d_model; d += 2) {
@@ -184,11 +208,20 @@ void score_tile(const uint16_t* q, int64_t d_model, const uint16_t* kp, int64_t 
         acc[r][1] = _mm512_dpbf16_ps(acc[r][1], qr, k1);
       }
     }
-    for (int r = 0; r < R; ++r) {
-      _mm512_storeu_ps(scores + r * kKeyBlock + j, acc[r][0]);
-      _mm512_storeu_ps(scores + r * kKeyBlock + j + W, acc[r][1]);
-    }
+    for (int r = 0; r < R; ++r)
+      for (int u = 0; u < 2; ++u) {
+        const vf x = mask_padding(reinterpret_cast<vf&>(acc[r][u]), j + u * W, nk);
+        store(scores + r * kKeyBlock + j + u * W, x);
+        mx[r] = vmax(mx[r], x);
+      }
   }
+  for (int r = 0; r < R; ++r) row_max[r] = hmax(mx[r]);
+}
+
+// 16 probabilities rounded to bf16 (round to nearest even).
+inline void store_probs(uint16_t* p, vf e) {
+  const __m256bh h = _mm512_cvtneps_pbh(reinterpret_cast<__m512&>(e));
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), reinterpret_cast<const __m256i&>(h));
 }
 
 // p16 (R, kKeyBlock) bf16 probabilities, nk rounded up to even (the padded key is 0 in p16 and in vp).
@@ -223,19 +256,19 @@ struct RowState {
   alignas(64) float acc[kQueryBlock * kMaxHeadDim];
 };
 
-// One row's softmax step over a key block's scores s[0:nkp] (keys from nk on are padding): exponentiates s in
-// place, updates the row's max and sum, rescales its accumulated output.
-inline void softmax_step(float* s, int nk, int nkp, RowState& st, int row, int64_t d_model) {
-  for (int j = nk; j < nkp; ++j) s[j] = -INFINITY;
-  vf mx = splat(-INFINITY);
-  for (int j = 0; j < nkp; j += W) mx = mx > load(s + j) ? mx : load(s + j);
+inline void store_probs(float* p, vf e) { store(p, e); }
+
+// One row's softmax step over a key block's scores s[0:nkp] (padding -inf), whose largest is block_max: writes
+// the exponentials to p (in place over s, or as bf16), updates the row's max and sum, rescales its output.
+template <int Degree, typename P>
+inline void softmax_step(const float* s, P* p, int nkp, float block_max, RowState& st, int row, int64_t d_model) {
   float& m = st.m[row];
-  const float m_new = std::max(m, hmax(mx));
+  const float m_new = std::max(m, block_max);
   const float rescale = m == -INFINITY ? 0.0f : std::exp(m - m_new);
   vf sum = splat(0.0f);
   for (int j = 0; j < nkp; j += W) {
-    vf e = exp_neg(load(s + j) - splat(m_new));
-    store(s + j, e);
+    const vf e = exp_neg<Degree>(load(s + j) - splat(m_new));
+    store_probs(p + j, e);
     sum += e;
   }
   st.l[row] = st.l[row] * rescale + hsum(sum);
@@ -252,20 +285,18 @@ template <int R, typename T>
 void attend_block(const T* q, const T* kt, int64_t n_pad, const T* v, int64_t d_model, int nk, RowState& st,
                   int r0) {
   alignas(64) float scores[R * kKeyBlock];
+  float row_max[R];
   const int nkp = (nk + kTile - 1) / kTile * kTile;  // keys are zero-padded to kTile; the padded scores are masked
-  score_tile<R>(q, d_model, kt, n_pad, nkp, scores);
-  for (int r = 0; r < R; ++r) softmax_step(scores + r * kKeyBlock, nk, nkp, st, r0 + r, d_model);
+  score_tile<R>(q, d_model, kt, n_pad, nk, nkp, scores, row_max);
   if constexpr (sizeof(T) == 4) {
+    for (int r = 0; r < R; ++r)
+      softmax_step<6>(scores + r * kKeyBlock, scores + r * kKeyBlock, nkp, row_max[r], st, r0 + r, d_model);
     value_tile<R>(scores, v, d_model, nk, st.acc + r0 * d_model);
   } else {
 #if defined(VITJAX_DPBF16)
     alignas(64) uint16_t p16[R * kKeyBlock];
     for (int r = 0; r < R; ++r)
-      for (int j = 0; j < nkp; j += kTile) {
-        const float* s = scores + r * kKeyBlock + j;
-        _mm512_storeu_si512(p16 + r * kKeyBlock + j,
-                            (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(s + W), _mm512_loadu_ps(s)));
-      }
+      softmax_step<4>(scores + r * kKeyBlock, p16 + r * kKeyBlock, nkp, row_max[r], st, r0 + r, d_model);
     value_tile<R>(p16, v, d_model, (nk + 1) / 2 * 2, st.acc + r0 * d_model);
 #endif
   }
@@ -282,7 +313,8 @@ constexpr BlockFn<T> block_fn(int rows, std::integer_sequence<int, Rs...>) {
 
 // `rows` (<= kQueryBlock) query rows against all keys, key block by key block: each block of K and V (2 x 32 KB
 // at head_dim 64 in float32 with 128 keys, 2 x 128 KB with 512) is read from cache by every micro-tile of the
-// item, not streamed from memory once per tile. Element offsets of key k0: k0 in kt's rows (float) or k0 pairs (bf16), k0 * D in v (both layouts).
+// item, not streamed from memory once per tile. Element offsets of key k0: k0 in kt's rows (float) or k0 pairs
+// (bf16), k0 * D in v (both layouts).
 template <typename T>
 void attend_rows(const T* q, const T* kt, int64_t n_pad, const T* v, int64_t n, int64_t d_model, int rows,
                  float* out, float* lse) {
