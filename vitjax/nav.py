@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from vitjax import backbones, controller, image_resize, preprocess, segmenter, vit
+from vitjax import backbones, controller, host_memory, image_resize, preprocess, segmenter, vit
 from vitjax.execution import DEFAULT, Execution
 from vitjax.resolution import check_resolution
 
@@ -51,7 +51,9 @@ def pilot(model: segmenter.Segmenter, task: str = "lane", resolution: int | None
     """A Pilot from a loaded model (vitjax.load), run with the model's `execution`; resolution defaults to the
     model's training resolution; compute_dtype="bfloat16" runs the matmuls in bf16 with f32 accumulation
     (vitjax/matmul.py), attention="ffi" the fused C++ attention kernel (vitjax/kernels/), each overriding the
-    model's execution."""
+    model's execution. Calls host_memory.reuse_freed_memory(): a frame's temporaries stay in the heap for the next.
+    """
+    host_memory.reuse_freed_memory()
     cfg = controller.ControllerConfig(task=task, **controller_args)
     ex = model.execution if compute_dtype is None else model.execution.replace(compute_dtype=compute_dtype)
     ex = ex if attention is None else ex.replace(attention=attention)

@@ -84,7 +84,7 @@ def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None, atten
     attention "auto": what vitjax.fastest picks here (its choice goes into `info`)."""
     import jax
 
-    from vitjax import fastest, nav, segmenter
+    from vitjax import fastest, host_memory, nav, segmenter
     from vitjax.kernels import attention_ffi
 
     cfg = bench_models.segmenter_config(model_token)
@@ -112,7 +112,8 @@ def pipeline_vitjax(model_token, r: int, compute_dtype: str | None = None, atten
 
     trained = {k: v for k, v in params.items() if k != backbones.STATS}  # running statistics are not parameters
     info = {"device": str(jax.devices()[0]), "params": param_tree.param_count(trained), "jax": jax.__version__,
-            "attention": attention_ffi.status() if attention == "ffi" else "jax", **auto}
+            "attention": attention_ffi.status() if attention == "ffi" else "jax", "host_memory": host_memory.status(),
+            **auto}
     return Pipeline(run=lambda: jax.block_until_ready(nav.step(pilot, camera, phi)),
                     matmul=lambda: mm(a).block_until_ready(), info=info, memory=memory,
                     matmul_bf16=lambda: mm16(a16).block_until_ready())
