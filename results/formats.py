@@ -80,7 +80,8 @@ def origin(records: dict[str, dict]) -> str:
     clauses = []
     for what, files in groups.items():
         folders = {f.rsplit("/", 1)[0] for f in files}
-        if len(files) > 2 and len(folders) == 1:  # a folder of runs: name the folder, not every file
+        if len(files) > 2 and len(folders) == 1 and folders != {"`results"}:  # a folder of runs: name the folder
             files = [f"{folders.pop()}/`"]
-        clauses.append(f"{' and '.join(files)} ({what})")
+        named = files[0] if len(files) == 1 else f"{', '.join(files[:-1])} and {files[-1]}"
+        clauses.append(f"{named} ({what})")
     return f"From {'; '.join(clauses)}."

@@ -15,13 +15,14 @@ PROFILE_PARTS = (("patch_embed", "patch embedding"), ("dense", "qkv, proj, fc1, 
                  ("gelu", "GELU"), ("rest", "rest"))
 
 
-PROFILE_FILES = ("profile_step.json", "profile_step_ffi.json")  # the JAX attention; the kernel's (optional)
+# the JAX attention; the kernel's; the bf16 pipeline with the kernel (the last two optional)
+PROFILE_FILES = ("profile_step.json", "profile_step_ffi.json", "profile_step_bf16_ffi.json")
 
 
 def profile(results: Path) -> str:
     """Where one nav.step's time goes (nav.bench.profile_step): each part's share, the matmuls' share and rate;
-    with profile_step_ffi.json also the rows of the fused attention kernel, and every row's attention rate beside
-    the dense matmuls'."""
+    with profile_step_ffi.json (profile_step_bf16_ffi.json) also the rows of the fused attention kernel (with bf16
+    matmuls), and every row's attention rate beside the dense matmuls'."""
     files, rows = {}, []
     for name in PROFILE_FILES:
         if name == PROFILE_FILES[0] or (results / name).exists():
@@ -34,16 +35,17 @@ def profile(results: Path) -> str:
              f"of the whole; medians) on a "
              f"{describe(rec['machine'])}; each part's share of the whole step (the kernel's rows: its one call does "
              "the attention matmuls and the softmax, all under attention matmuls):", "",
-             "| model | input | attention | step ms | " + " | ".join(name for _, name in PROFILE_PARTS)
+             "| model | input | matmul inputs | attention | step ms | " + " | ".join(name for _, name in PROFILE_PARTS)
              + " | all matmuls | matmul GFLOP/s | attention GFLOP/s | dense GFLOP/s | 2048x2048 matmul GFLOP/s | "
                "parts / step |",
-             "|---|---|---|---|" + "---|" * (len(PROFILE_PARTS) + 6)]
-    for r in sorted(rows, key=lambda r: (r["depth"], r["resolution"], r.get("attention", {}).get("impl", "jax"))):
+             "|---|---|---|---|---|" + "---|" * (len(PROFILE_PARTS) + 6)]
+    order = lambda r: (r["depth"], r["resolution"], r["compute_dtype"], r.get("attention", {}).get("impl", "jax"))  # noqa: E731
+    for r in sorted(rows, key=order):
         label = f"ViT {r['depth']} block" + ("s" if r["depth"] > 1 else "")
         att = r.get("attention", {})
         impl = {"jax": "JAX", "ffi": "kernel"}[att.get("impl", "jax")]
         rate_of = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731  (records before the attention rate)
-        lines.append(f"| {label} | {r['resolution']} | {impl} | {r['step_s'] * 1e3:.0f} | "
+        lines.append(f"| {label} | {r['resolution']} | {r['compute_dtype']} | {impl} | {r['step_s'] * 1e3:.1f} | "
                      + " | ".join(f"{r['shares'][key]:.0%}" for key, _ in PROFILE_PARTS)
                      + f" | {r['matmul_share']:.0%} | {r['matmul_gflops']:.0f} | {rate_of(att.get('gflops'))} | "
                      f"{rate_of(r.get('dense_gflops'))} | {r['square_matmul_gflops']:.0f} | "

@@ -18,7 +18,8 @@ the README is left as written. Blocks and their sources:
     ssl          results/ssl_vs_random.json  python -m train.pretrain.ssl_compare --ssl RUN/backbone ... --json
     bf16-training  results/bf16_training.json  python -m train.dtype_compare ... --json results/bf16_training.json
     profile      results/profile_step.json   python -m nav.bench.profile_step ... --json results/profile_step.json
-                 (+ results/profile_step_ffi.json: the same with --ffi, where it exists)
+                 (+ results/profile_step_ffi.json and profile_step_bf16_ffi.json: the same with --ffi, and with
+                 --bf16 --ffi, where they exist)
     profile-cnn  results/profile_cnn.json    python -m nav.bench.profile_cnn ... --json results/profile_cnn.json
     multiprocess results/multiprocess.json   python -m train.bench_processes --json results/multiprocess.json
     pretrain-recipe  results/pretrain_recipe.json  python -m train.bench_recipe --preset dino-vits8 --json ...

@@ -98,8 +98,8 @@ F32_PEERS = ("torch", "torch-compile", "onnxruntime", "openvino-f32")
 
 def peer_table(rows, record: dict | None = None) -> list[str]:
     """Table I beside the deployment peers (rows measured with --peers): images/s of every pipeline, vitjax f32
-    (and f32 with the attention kernel, rows measured with --ffi) against the fastest f32 peer and vitjax bf16
-    against OpenVINO's default precision (paired ratios, min-max)."""
+    (and f32 with the attention kernel, rows measured with --ffi) against the fastest f32 peer, vitjax bf16 and
+    what `auto` picks (rows measured with --auto) against OpenVINO's default precision (paired ratios, min-max)."""
     rows = [r for r in rows if all("images_per_s" in r.get(p, {}) for p, _ in PEER_COLUMNS)]
     if not rows:
         return []
@@ -115,11 +115,11 @@ def peer_table(rows, record: dict | None = None) -> list[str]:
              "whose images/s here are from those rounds; PyTorch eager's from Table I's). The fastest f32 peer is the "
              "one with the smallest paired ratio. "
              + where, "",
-             "| model | input | vitjax f32 | vitjax f32 + attention kernel | vitjax bf16 | PyTorch eager | "
+             "| model | input | vitjax f32 | vitjax f32 + attention kernel | vitjax bf16 | `auto` picks | PyTorch eager | "
              + " | ".join(n for _, n in PEER_COLUMNS) + " | f32 vs fastest f32 peer | f32 + kernel vs fastest f32 peer | "
-             "bf16 vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 14]
+             "bf16 vs OpenVINO default | `auto` vs OpenVINO default | bf16 share of bf16 matmul |", "|" + "---|" * 16]
     for row in rows:
-        j, b, k = row["vitjax"], row.get("vitjax-bf16", {}), row.get("vitjax-ffi", {})
+        j, b, k, a = row["vitjax"], row.get("vitjax-bf16", {}), row.get("vitjax-ffi", {}), row.get("vitjax-auto", {})
 
         def ips(fw):  # a vitjax pipeline's rate in the rounds it shared with the peers
             return rate(fw.get("peer_rounds", fw)["images_per_s"]) if "images_per_s" in fw else "-"
@@ -136,10 +136,11 @@ def peer_table(rows, record: dict | None = None) -> list[str]:
             return f"{vs(fw, best)} ({dict(PEER_COLUMNS).get(best, 'PyTorch eager')})"
 
         share = f"{b['share_of_bf16_matmul']:.0%}" if "share_of_bf16_matmul" in b else "-"
+        picked = f"{ips(a)} ({a['auto']['winner']})" if "auto" in a else "-"
         lines.append(" | ".join([
-            f"| {row['model']}", str(row["resolution"]), ips(j), ips(k), ips(b),
+            f"| {row['model']}", str(row["resolution"]), ips(j), ips(k), ips(b), picked,
             rate(row["torch"]["images_per_s"]), *(rate(row[p]["images_per_s"]) for p, _ in PEER_COLUMNS),
-            vs_fastest(j), vs_fastest(k), vs(b, "openvino"), share]) + " |")
+            vs_fastest(j), vs_fastest(k), vs(b, "openvino"), vs(a, "openvino"), share]) + " |")
     return lines
 
 

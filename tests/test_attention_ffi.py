@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -49,10 +50,13 @@ def test_matches_the_jax_attention_at_every_token_count(n):
 
 
 def test_matches_at_960():
-    """14,401 tokens (a 960 input), one head: the chunked JAX attention as the reference."""
+    """14,401 tokens (a 960 input), one head: the chunked JAX attention as the reference, float32 and bf16."""
     q, k, v = qkv(14401, h=1, seed=3)
     ref = attention.chunked_attention(q, k, v, chunk=256)
     assert np.abs(np.asarray(fused(q, k, v)) - np.asarray(ref)).max() <= 1e-5 * np.abs(np.asarray(ref)).max()
+    ref16 = np.asarray(attention.chunked_attention(q, k, v, chunk=256, dtype="bfloat16"))
+    ours16 = np.asarray(jax.jit(attention.fused_attention, static_argnums=3)(q, k, v, "bfloat16"))
+    assert np.abs(ours16 - ref16).max() <= 2e-2 * np.abs(ref16).max()
 
 
 def test_batched_and_large_scores_stay_finite():
@@ -96,6 +100,7 @@ OTHER_BUILD = ("import json, numpy as np, jax, jax.numpy as jnp; from vitjax imp
                "'bf16': err(attention.fused_attention(q, k, v, 'bfloat16'), ref16)}))")
 
 
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="x86 compiler flags")
 @pytest.mark.parametrize("flags, not_isa", [("-mno-avx512f", "avx512"), ("-mno-avx512bf16", "avx512 + avx512-bf16")])
 def test_the_narrower_vector_paths_agree(tmp_path, flags, not_isa):
     """The AVX2 path (-mno-avx512f) and the AVX-512 path without bf16 dot products (-mno-avx512bf16), built here

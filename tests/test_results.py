@@ -191,19 +191,26 @@ def test_peer_table_compares_with_the_fastest_f32_peer_and_openvinos_default():
            "vitjax-bf16": fw(0.0125, ratios={"openvino": {"median": 0.8, "range": [0.7, 0.9]}},
                              share_of_bf16_matmul=0.31),
            "vitjax-ffi": fw(0.016, ratios={"onnxruntime": {"median": 1.5, "range": [1.4, 1.6]}}),
+           "vitjax-auto": fw(0.008, ratios={"openvino": {"median": 1.2, "range": [1.1, 1.3]}},
+                             auto={"winner": "bfloat16+ffi"}),
            "torch": fw(0.05), "torch-compile": fw(0.03, torch="2.13.0+cpu"), "onnxruntime": fw(0.025, onnxruntime="1.32.0"),
            "openvino-f32": fw(0.04), "openvino": fw(0.01, openvino="2026.4.1-1-x", openvino_precision="bf16")}
     lines = table_i.peer_table([row, {"model": "ViT 3 blocks", "resolution": 240, "vitjax": fw(0.1)}])
     assert len(lines) == 6  # blank, sentence, blank, header, rule, one row (the row without peers is left out)
     assert "ONNX Runtime 1.32.0" in lines[1] and "OpenVINO 2026.4.1 (its default precision here: bf16)" in lines[1]
-    assert lines[3].count("|") == lines[4].count("|") == 15
-    # vitjax f32's rate from the peer rounds (40.0), the others' own; the fastest f32 peer by paired ratio
-    assert lines[5] == ("| ViT 1 block | 240 | 40.0 | 62.5 | 80.0 | 20.0 | 33.3 | 40.0 | 25.0 | 100 | 1.25 (1.19-1.32) "
-                        "(ONNX Runtime) | 1.50 (1.40-1.60) (ONNX Runtime) | 0.80 (0.70-0.90) | 31% |")
+    assert lines[3].count("|") == lines[4].count("|") == 17
+    # vitjax f32's rate from the peer rounds (40.0), the others' own; the fastest f32 peer by paired ratio; what
+    # auto picked, its rate and its ratio to OpenVINO's default
+    assert lines[5] == ("| ViT 1 block | 240 | 40.0 | 62.5 | 80.0 | 125 (bfloat16+ffi) | 20.0 | 33.3 | 40.0 | 25.0 | 100 | "
+                        "1.25 (1.19-1.32) (ONNX Runtime) | 1.50 (1.40-1.60) (ONNX Runtime) | 0.80 (0.70-0.90) | "
+                        "1.20 (1.10-1.30) | 31% |")
     ratios["torch"] = {"median": 1.1, "range": [1.0, 1.2]}  # eager PyTorch does best against vitjax in its rounds
     assert "| 1.10 (1.00-1.20) (PyTorch eager) |" in table_i.peer_table([row])[5]
     del row["vitjax-ffi"]  # a file measured without --ffi: the kernel's cells are empty
     assert table_i.peer_table([row])[5].startswith("| ViT 1 block | 240 | 40.0 | - | 80.0 |")
+    del row["vitjax-auto"]  # without --auto: no pick, no ratio
+    cells = table_i.peer_table([row])[5].split(" | ")
+    assert cells[5] == "-" and cells[-2] == "-"
 
 
 @pytest.mark.parametrize("name, text, says", [

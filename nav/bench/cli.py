@@ -3,9 +3,9 @@
     python -m nav.bench --json runs/bench.json                   # ViT 1 and 3 blocks at 240, 480, 960
     python -m nav.bench --reps 7 --bf16 --resolutions 240 480 --json results/bench.json    # the README's Table I
     python -m nav.bench --depths 1 --resolutions 64 --reps 2 --json runs/bench_tiny.json    # CI's tiny mode
-    python -m nav.bench --peers --bf16 --ffi --reps 5 --resolutions 240 480 --json results/bench.json  # + deployment peers
+    python -m nav.bench --peers --bf16 --ffi --auto --reps 5 --resolutions 240 480 --json results/bench.json  # + deployment peers
     python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --ffi --auto --reps 5 --resolutions 240 480 --json results/table_i.json
-    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --reps 2 --resolutions 960 --json results/table_i_960.json
+    python -m nav.bench --depths 1 3 --cnns cnn24 cnn32 --bf16 --ffi --reps 2 --resolutions 960 --json results/table_i_960.json
 
 Each row runs one worker process per pipeline (vitjax f32, vitjax bf16 with --bf16, PyTorch; same thread
 count, random weights of the same network: a ViT cut or, with --cnns, a ResNet-50 cut (nav/bench/models.py),
