@@ -349,9 +349,9 @@ struct Work {
   float *out, *lse;
   int64_t bh, n, d_model, n_pad, blocks_per_head;
   bool dot16 = false;     // bf16 inputs on the dot-product path: kp and vp, no widening
-  std::vector<float> kt;  // (bh, D, n_pad): each head's keys transposed, zero-padded to kTile keys
+  std::unique_ptr<float[]> kt;  // (bh, D, n_pad): each head's keys transposed, zero-padded to kTile keys
   std::vector<float> q32, v32;  // bf16 inputs on the widening path: q and v widened, (bh, n, D)
-  std::vector<uint16_t> kp, vp;  // the dot-product path: (bh, D/2, n_pad, 2) and (bh, n_pad/2, D, 2)
+  std::unique_ptr<uint16_t[]> kp, vp;  // the dot-product path: (bh, D/2, n_pad, 2), (bh, n_pad/2, D, 2)
   Round rounds[2];        // 0: one item per head (lay out its keys); 1: one per (head, query block)
   std::mutex mu;
   std::condition_variable finished;
@@ -359,16 +359,31 @@ struct Work {
   void layout(int64_t h) {
     const int64_t at = h * n * d_model;
     if (dot16) {
-      uint16_t* kh = kp.data() + h * d_model * n_pad;
-      uint16_t* vh = vp.data() + h * d_model * n_pad;
-      for (int64_t j = 0; j < n; ++j)
-        for (int64_t d = 0; d < d_model; ++d) {
-          kh[(d / 2 * n_pad + j) * 2 + d % 2] = k16[at + j * d_model + d];
-          vh[(j / 2 * d_model + d) * 2 + j % 2] = v16[at + j * d_model + d];
+      // 32-bit words: a (d, d+1) pair of one key's k, or one column's v of a (j, j+1) pair of keys.
+      uint32_t* kh = reinterpret_cast<uint32_t*>(kp.get()) + h * d_model / 2 * n_pad;
+      uint32_t* vh = reinterpret_cast<uint32_t*>(vp.get()) + h * d_model / 2 * n_pad;
+      const int64_t pairs = d_model / 2;
+      for (int64_t j = 0; j < n; ++j) {
+        uint32_t row[kMaxHeadDim / 2];
+        std::memcpy(row, k16 + at + j * d_model, d_model * sizeof(uint16_t));
+        for (int64_t p = 0; p < pairs; ++p) kh[p * n_pad + j] = row[p];
+      }
+      for (int64_t p = 0; p < pairs; ++p) std::fill(kh + p * n_pad + n, kh + (p + 1) * n_pad, 0u);
+      for (int64_t j = 0; j < n_pad; j += 2) {
+        const uint16_t* v0 = v16 + at + j * d_model;
+        uint32_t* out = vh + j / 2 * d_model;
+        if (j + 1 < n) {
+          for (int64_t d = 0; d < d_model; ++d) out[d] = v0[d] | static_cast<uint32_t>(v0[d + d_model]) << 16;
+        } else if (j < n) {
+          for (int64_t d = 0; d < d_model; ++d) out[d] = v0[d];
+        } else {
+          std::fill(out, out + d_model, 0u);
         }
+      }
       return;
     }
-    float* th = kt.data() + h * d_model * n_pad;
+    float* th = kt.get() + h * d_model * n_pad;
+    for (int64_t d = 0; d < d_model; ++d) std::fill(th + d * n_pad + n, th + (d + 1) * n_pad, 0.0f);
     if (k16 == nullptr) {
       for (int64_t j = 0; j < n; ++j)
         for (int64_t d = 0; d < d_model; ++d) th[d * n_pad + j] = k[at + j * d_model + d];
@@ -387,12 +402,12 @@ struct Work {
     float* l = lse + h * n + row0;
 #if defined(VITJAX_DPBF16)
     if (dot16) {
-      attend_rows(q16 + (h * n + row0) * d_model, kp.data() + h * d_model * n_pad, n_pad,
-                  vp.data() + h * d_model * n_pad, n, d_model, rows, o, l);
+      attend_rows(q16 + (h * n + row0) * d_model, kp.get() + h * d_model * n_pad, n_pad,
+                  vp.get() + h * d_model * n_pad, n, d_model, rows, o, l);
       return;
     }
 #endif
-    attend_rows(q + (h * n + row0) * d_model, kt.data() + h * d_model * n_pad, n_pad, v + h * n * d_model, n,
+    attend_rows(q + (h * n + row0) * d_model, kt.get() + h * d_model * n_pad, n_pad, v + h * n * d_model, n,
                 d_model, rows, o, l);
   }
 
@@ -437,14 +452,14 @@ ffi::Error attention_impl(ffi::ThreadPool pool, ffi::Buffer<T> q, ffi::Buffer<T>
     work->v16 = reinterpret_cast<const uint16_t*>(v.typed_data());
 #if defined(VITJAX_DPBF16)
     work->dot16 = true;
-    work->kp.assign(bh * d_model * work->n_pad, 0);
-    work->vp.assign(bh * d_model * work->n_pad, 0);
+    work->kp.reset(new uint16_t[bh * d_model * work->n_pad]);  // uninitialised: layout() writes all of it
+    work->vp.reset(new uint16_t[bh * d_model * work->n_pad]);
 #else
     work->q32.resize(bh * n * d_model), work->v32.resize(bh * n * d_model);
     work->q = work->q32.data(), work->k = nullptr, work->v = work->v32.data();
 #endif
   }
-  if (!work->dot16) work->kt.assign(bh * d_model * work->n_pad, 0.0f);
+  if (!work->dot16) work->kt.reset(new float[bh * d_model * work->n_pad]);
   work->out = out->typed_data(), work->lse = lse->typed_data();
   work->rounds[0].end = bh;
   work->rounds[1].end = bh * work->blocks_per_head;
