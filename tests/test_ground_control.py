@@ -360,3 +360,12 @@ def test_short_drive_around_a_duckie_without_a_major():
         recorder.command(out, (0.0, 0.0), 1)
         recorder.frame(8.0, frame, info)
         assert (recorder.ring[-1].truth == out["class_map"]).all()
+
+
+def test_the_whole_body_check_dodges_as_the_arc_check_does():
+    """swept_body (off by default): the dodge of the test above still turns left onto a free arc."""
+    whole = dataclasses.replace(GROUND, ground=dataclasses.replace(P, swept_body=True))
+    cm = lane_map(obstacles=[(0.28, 0.0), (0.6, 0.265)])
+    _, out = drive(cm, config=whole)
+    assert float(out["curvature"]) > 1.0 and float(out["arc_clear_m"]) >= P.swept_need
+    assert not P.swept_body

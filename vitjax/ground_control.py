@@ -133,6 +133,12 @@ class GroundParams:
     v_min: float = 0.0  # a commanded v below this is 0: stopped
     turn_clearance_ahead: float = 0.15  # m: turn_clearance for the points ahead of the axle
     turn_hold: bool = False  # a turn in place keeps the side it started on while the robot stands
+    # ... and for what those tries showed: the swept arc checked for the whole body (vitjax/swept_path.py's
+    # body_clearance: the rear corners' swing in a hard turn too), not only for points ahead along the arc; off,
+    # not yet driven.
+    swept_body: bool = False
+    body_front: float = 0.09  # m ahead of the axle (the DB18's 0.066 and a margin), for swept_body
+    body_rear: float = 0.13  # m behind it (0.114 and a margin)
     period: float = 1.0 / 30.0  # s between frames (the loop's control period)
 
     def __post_init__(self):
@@ -278,7 +284,12 @@ def step(class_map, phi, p: GroundParams, v_max: float, omega_max: float, aspect
         hit = jnp.concatenate([obstacles, memory[0] < obstacle_memory.FAR / 2])
         candidates = jnp.concatenate([curvature[None], jnp.linspace(
             -p.swept_max_curvature, p.swept_max_curvature, p.swept_candidates)])  # (K,) 1/m
-        reach = swept_path.arc_clearance(px, py, hit, candidates, p.half_width, p.swept_horizon, p.min_hits)
+        if p.swept_body:  # plus the front overhang: the speed law's distances are from the axle to the object
+            reach = p.body_front + swept_path.body_clearance(px, py, hit, candidates, p.body_front, p.body_rear,
+                                                             p.half_width, p.swept_horizon, min_hits=p.min_hits)
+            reach = reach.clip(max=p.swept_horizon)
+        else:
+            reach = swept_path.arc_clearance(px, py, hit, candidates, p.half_width, p.swept_horizon, p.min_hits)
         # a dodge stays on the road: the white lines are walls for every arc but the one the lane law wants
         walls = swept_path.arc_clearance(jnp.asarray(cx), jnp.asarray(cy), white, candidates, p.line_margin,
                                          p.swept_horizon, p.min_hits)

@@ -2,6 +2,7 @@
 wanted one that is free.
 
     reach = arc_clearance(px, py, hit, curvatures, half_width=0.1, horizon=0.6)   # (K,) m
+    reach = body_clearance(px, py, hit, curvatures, front=0.09, rear=0.13, half_width=0.1, horizon=0.6)
     reach = jnp.minimum(reach, arc_in_view(curvatures, camera, aspect, near=0.12, horizon=0.6))
     k, d = choose_arc(k_wanted, candidates, reach, need=0.3)
 
@@ -36,6 +37,36 @@ def arc_clearance(px, py, hit, curvatures, half_width: float, horizon: float, mi
     along = jnp.where(on, along, horizon)
     nearest = jnp.min(along, axis=-1) if min_hits == 1 else jnp.sort(along, axis=-1)[:, min_hits - 1]
     return nearest.clip(max=horizon)
+
+
+def body_clearance(px, py, hit, curvatures, front: float, rear: float, half_width: float, horizon: float,
+                   samples: int = 32, max_turn: float = 0.08, min_hits: int = 1):
+    """(K,) m: for each curvature, how far the axle can drive along its arc before the whole body, the rectangle
+    from `rear` m behind the axle to `front` m ahead of it and `half_width` either side, covers `min_hits` hit
+    points at one of `samples` poses along it, spaced horizon / samples apart and at most `max_turn` rad of heading
+    (the last free pose's arc length; where none is blocked, as far as the poses go, `horizon` for all but the
+    tightest arcs). Unlike `arc_clearance`, which asks only about points ahead along the arc, this counts the rear
+    corners' swing in a hard turn, which sweeps ground beside and behind the axle. Points the body covers where
+    it stands now are left out: it cannot steer away from what it already touches. px, py, hit: (n,)."""
+    k = curvatures[:, None]  # (K, 1)
+    step = jnp.minimum(horizon / samples, max_turn / jnp.maximum(jnp.abs(k), 1e-6))  # (K, 1) m between poses
+    s = step * jnp.arange(1, samples + 1)  # (K, S) m
+    small = jnp.abs(k) < 1e-4
+    safe = jnp.where(small, 1.0, k)
+    x0 = jnp.where(small, s, jnp.sin(k * s) / safe)[..., None]  # (K, S, 1) the axle's pose along the arc
+    y0 = jnp.where(small, 0.0, (1.0 - jnp.cos(k * s)) / safe)[..., None]
+    c, sn = jnp.cos(k * s)[..., None], jnp.sin(k * s)[..., None]
+    dx, dy = px - x0, py - y0  # (K, S, n)
+    bx, by = c * dx + sn * dy, c * dy - sn * dx  # in the body's frame at that pose
+
+    def covers(bx, by):
+        return (bx <= front) & (bx >= -rear) & (jnp.abs(by) <= half_width)
+
+    counted = hit & ~covers(px, py)  # (n,)
+    blocked = jnp.sum(counted & covers(bx, by), axis=-1) >= min_hits  # (K, S)
+    first = jnp.argmax(blocked, axis=-1)  # (K,)
+    last_free = jnp.take_along_axis(s, jnp.maximum(first - 1, 0)[:, None], axis=-1)[:, 0]
+    return jnp.where(jnp.any(blocked, axis=-1), jnp.where(first == 0, 0.0, last_free), s[:, -1]).clip(max=horizon)
 
 
 def arc_in_view(curvatures, camera: dict, aspect: float, near: float, horizon: float, samples: int = 16):
