@@ -173,14 +173,6 @@ void value_cols(const float* p, const float* v, int64_t d_model, int nk, float* 
     for (int u = 0; u < V; ++u) store(acc + r * d_model + c0 + u * W, a[r][u]);
 }
 
-// The value step over all D columns (a multiple of 16: kTile-wide micro-tiles, then one of W if D % kTile).
-template <int R>
-void value_tile(const float* p, const float* v, int64_t d_model, int nk, float* acc) {
-  int64_t c = 0;
-  for (; c + kTile <= d_model; c += kTile) value_cols<R, 2>(p, v, d_model, nk, acc, c);
-  for (; c < d_model; c += W) value_cols<R, 1>(p, v, d_model, nk, acc, c);
-}
-
 #if defined(VITJAX_DPBF16)
 // The bf16 layouts, written once per head: K as (D/2, n_keys, 2) and V as (n_keys/2, D, 2), pairs along the axis
 // each dot product sums over, so one 32-bit broadcast of a (q or p) pair meets 16 keys or 16 columns.
@@ -241,14 +233,16 @@ void value_cols(const uint16_t* p16, const uint16_t* vp, int64_t d_model, int nk
   for (int r = 0; r < R; ++r)
     for (int u = 0; u < V; ++u) _mm512_storeu_ps(acc + r * d_model + c0 + u * W, a[r][u]);
 }
-
-template <int R>
-void value_tile(const uint16_t* p16, const uint16_t* vp, int64_t d_model, int nk, float* acc) {
-  int64_t c = 0;
-  for (; c + kTile <= d_model; c += kTile) value_cols<R, 2>(p16, vp, d_model, nk, acc, c);
-  for (; c < d_model; c += W) value_cols<R, 1>(p16, vp, d_model, nk, acc, c);
-}
 #endif
+
+// The value step over all D columns (a multiple of 16: kTile-wide micro-tiles, then one of W if D % kTile), for
+// float32 probabilities and values or (the dot-product path) their bf16 layouts.
+template <int R, typename P, typename V>
+void value_tile(const P* p, const V* v, int64_t d_model, int nk, float* acc) {
+  int64_t c = 0;
+  for (; c + kTile <= d_model; c += kTile) value_cols<R, 2>(p, v, d_model, nk, acc, c);
+  for (; c < d_model; c += W) value_cols<R, 1>(p, v, d_model, nk, acc, c);
+}
 
 // Online-softmax state of a work item's query rows: running max, running sum, unnormalised output.
 struct RowState {
