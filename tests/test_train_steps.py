@@ -57,13 +57,18 @@ def _max_diff(jax_tree, torch_named):
     return max(float(np.abs(np.asarray(jax_tree[k]) - v).max()) for k, v in torch_named.items())
 
 
-def _head_diff(state, head_t):
-    """Max abs difference between our updated head and torch's nn.Sequential head (Linear at 0, 2, 4)."""
+def _torch_head(state, head_t):
+    """torch's nn.Sequential head (Linear at 0, 2, 4) under our flat names."""
     torch_head = {}
     for i, name in enumerate(sorted(state["params"]["head"], key=int)):
         torch_head[f"{name}.kernel"] = head_t[2 * i].weight.detach().numpy().T
         torch_head[f"{name}.bias"] = head_t[2 * i].bias.detach().numpy()
-    return _max_diff(vit.flatten(state["params"]["head"]), torch_head)
+    return torch_head
+
+
+def _head_diff(state, head_t):
+    """Max abs difference between our updated head and torch's."""
+    return _max_diff(vit.flatten(state["params"]["head"]), _torch_head(state, head_t))
 
 
 def test_head_step_matches_torch_adam(setup):
@@ -77,6 +82,8 @@ def test_head_step_matches_torch_adam(setup):
     opt = torch.optim.Adam(head_t.parameters(), lr=1e-3)
     loss_t = _torch_loss(ref, head_t, images, labels)
     loss_t.backward()
+    grads = {f"{name}.{key}": (layer.weight.grad.numpy().T if key == "kernel" else layer.bias.grad.numpy()).copy()
+             for name, layer in zip(sorted(params["head"], key=int), head_t[::2]) for key in ("kernel", "bias")}
     opt.step()
 
     tx = steps.optimizer("head", params)
@@ -84,10 +91,18 @@ def test_head_step_matches_torch_adam(setup):
     step = steps.make_train_step(cfg, tx, "head")
     state, out = step(steps.init_state(params, tx), jnp.asarray(images), jnp.asarray(labels))
     rel = abs(float(out["loss"]) - loss_t.item()) / loss_t.item()
-    diff = _head_diff(state, head_t)
+    # Adam's first step is lr * g / (|g| + eps): where |g| is near eps (1e-8), float32 rounding of g moves it by a
+    # sizeable part of lr, so the two frameworks are compared where it is well conditioned, |g| > 100 eps, and
+    # elsewhere only held to a step of at most lr.
+    ours, theirs = vit.flatten(state["params"]["head"]), _torch_head(state, head_t)
+    flat_before = vit.flatten(before["head"])
+    steady = {k: np.abs(grads[k]) > 1e-6 for k in theirs}
+    diff = max(float(np.abs(np.asarray(ours[k]) - theirs[k])[steady[k]].max(initial=0.0)) for k in theirs)
+    step_size = max(float(np.abs(np.asarray(ours[k]) - flat_before[k]).max()) for k in theirs)
     PARITY["train head step: loss rel"] = rel
     PARITY["train head step: updated head params"] = diff
-    assert rel < 1e-5 and diff < 1e-5
+    assert rel < 1e-5 and diff < 1e-6 and step_size <= 1e-3 * (1 + 1e-4)
+    assert sum(int(m.sum()) for m in steady.values()) > 0.9 * sum(m.size for m in steady.values())
     moved = float(np.abs(np.asarray(state["params"]["head"]["0"]["kernel"]) - before["head"]["0"]["kernel"]).max())
     assert moved > 5e-4  # an Adam step of lr 1e-3 really happened
     for a, b in zip(jax.tree.leaves(state["params"]["backbone"]), jax.tree.leaves(before["backbone"])):
