@@ -59,7 +59,9 @@ def test_train_run_two_processes_equal_one(data, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     run_ok("train.run", ["--data", data, "--out", one, *RUN], 1, 4)
     done = run_ok("train.run", ["--data", data, "--out", two, *RUN], 2, 2)
-    assert "test (" in done[0][1] and done[1][1] == ""  # process 0 reports, and writes the run's files
+    # process 0 reports, and writes the run's files; process 1 prints nothing (one CI run saw a lone "\n" on its
+    # stdout, written by no print of ours: whitespace is not a report)
+    assert "test (" in done[0][1] and done[1][1].strip() == ""
     assert not any("Gloo" in err or "Check failure" in err for _, _, err in done)
     diff = max_diff(segmenter.load(one).params, segmenter.load(two).params)
     print(f"train.run 2x2 vs 1x4: max |weight difference| {diff:.3g}")
